@@ -1,0 +1,100 @@
+"""The interface every policy shares, and receding-horizon execution of action chunks.
+
+    forward(batch) -> (loss, metrics)        training, for the policy's current stage
+    predict_action_chunk(batch) -> (B, T, A) one planned chunk per batch row
+    select_action(batch) -> (B, A)           receding horizon: replan every T_a steps
+    reset()                                  forget the queued actions (new episodes)
+
+The batch is a dict of tensors: `obs` (a dict per key, (B, h, ...)), `actions` (B, T, A),
+`action_is_pad` (B, T), `task_id` (B,), optionally `task_emb` (B, E).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from skillquest.serialization import PretrainedMixin
+
+Batch = Mapping[str, Any]
+
+
+def select_rows(batch: Batch, rows: Tensor) -> dict[str, Any]:
+    """The batch restricted to `rows` (a bool mask or indices), nested dicts included."""
+    return {
+        k: select_rows(v, rows) if isinstance(v, Mapping) else v[rows] for k, v in batch.items()
+    }
+
+
+def first_tensor(batch: Batch) -> Tensor:
+    for value in batch.values():
+        found = first_tensor(value) if isinstance(value, Mapping) else value
+        if isinstance(found, Tensor):
+            return found
+    raise ValueError("the batch holds no tensors")
+
+
+class Policy(PretrainedMixin, nn.Module, ABC):
+    """Base class: subclasses implement `forward`, `predict_action_chunk` and say how many
+    actions of each chunk are executed (`execution_horizon`)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._queue: Tensor | None = None  # (B, T_a, A): the actions planned per row
+        self._next: Tensor | None = None  # (B,): index of each row's next queued action
+
+    @property
+    @abstractmethod
+    def execution_horizon(self) -> int:
+        """T_a: actions executed from each chunk before replanning."""
+
+    @abstractmethod
+    def forward(self, batch: Batch) -> tuple[Tensor, dict[str, float]]: ...
+
+    @abstractmethod
+    def predict_action_chunk(self, batch: Batch) -> Tensor: ...
+
+    def plan_actions(self, batch: Batch) -> Tensor:
+        """The T_a actions to execute from a fresh chunk, (B, T_a, A). Policies that can
+        compute only those (e.g. with a causal decoder) override this."""
+        return self.predict_action_chunk(batch)[:, : self.execution_horizon]
+
+    def reset(self, rows: Tensor | None = None) -> None:
+        """Drop the queued actions of all rows, or only of `rows` (bool mask or indices),
+        e.g. the envs that just started a new episode."""
+        if rows is None or self._next is None:
+            self._queue = self._next = None
+        else:
+            self._next[rows] = self.execution_horizon
+
+    @torch.no_grad()
+    def select_action(self, batch: Batch) -> Tensor:
+        """One action per row; rows whose queue is empty get a new chunk, in one call."""
+        first = first_tensor(batch)
+        b = first.shape[0]
+        if self._next is not None and self._next.shape[0] != b:
+            raise ValueError(
+                f"select_action got a batch of {b} rows while {self._next.shape[0]} are "
+                "queued; call reset() when the number of environments changes"
+            )
+        if self._next is None:
+            self._next = torch.full((b,), self.execution_horizon, dtype=torch.long)
+        replan = self._next >= self.execution_horizon
+        if replan.any():
+            rows = replan.nonzero().squeeze(1)
+            sub = batch if len(rows) == b else select_rows(batch, rows.to(first.device))
+            chunk = self.plan_actions(sub)
+            if self._queue is None:
+                self._queue = chunk.new_zeros(b, *chunk.shape[1:])
+            self._queue[rows.to(chunk.device)] = chunk
+            self._next[rows] = 0
+        assert self._queue is not None
+        index = self._next.to(self._queue.device)
+        action = self._queue[torch.arange(b, device=self._queue.device), index]
+        self._next += 1
+        return action
+

@@ -1,0 +1,124 @@
+"""Config dataclasses as JSON, weights as safetensors: `save_pretrained` / `from_pretrained`.
+
+A leaf module: it imports nothing else of ours, so every layer may use it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import types
+import typing
+from pathlib import Path
+from typing import Any, ClassVar, Self, TypeVar
+
+import safetensors.torch
+import torch
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+C = TypeVar("C")
+
+
+def config_from_dict(cls: type[C], data: dict[str, Any]) -> C:
+    """Build the dataclass `cls` from `data`, refusing fields it does not have.
+
+    Nested dataclass fields are built recursively; JSON lists become tuples where the field
+    is typed as a tuple, so a saved config compares equal to the one it came from.
+    """
+    if not isinstance(data, dict):
+        raise TypeError(f"{cls.__name__}: expected a dict of fields, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(
+            f"{cls.__name__}: unknown config field(s) {unknown}; known fields: {sorted(known)}"
+        )
+    return cls(**{name: _coerce(hints[name], value) for name, value in data.items()})
+
+
+def _coerce(hint: Any, value: Any) -> Any:
+    """Turn a JSON value back into the type a dataclass field declares."""
+    if value is None:
+        return None
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _coerce(options[0], value) if len(options) == 1 else value
+    if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        return config_from_dict(hint, value)  # type: ignore[arg-type]
+    if origin is tuple and isinstance(value, list | tuple):
+        return tuple(value)
+    if origin is dict and isinstance(value, dict):
+        _, value_hint = typing.get_args(hint)
+        return {k: _coerce(value_hint, v) for k, v in value.items()}
+    return value
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a file so that a crash leaves either the old file or the new one, never half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class PretrainedMixin:
+    """`save_pretrained(dir)` writes config.json + model.safetensors; `from_pretrained(dir)`
+    rebuilds the same model. Subclasses are `nn.Module`s with a `config` dataclass attribute
+    and name its class in `config_class`."""
+
+    config_class: ClassVar[type]
+    config: Any
+
+    def save_pretrained(self, directory: str | os.PathLike[str]) -> Path:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        meta = {"model": type(self).__name__, "config": config_to_dict(self.config)}
+        module = typing.cast(torch.nn.Module, self)
+        fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{WEIGHTS_NAME}.")
+        os.close(fd)
+        try:
+            safetensors.torch.save_model(module, tmp)
+            os.replace(tmp, directory / WEIGHTS_NAME)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        atomic_write_text(directory / CONFIG_NAME, json.dumps(meta, indent=2) + "\n")
+        return directory
+
+    @classmethod
+    def load_config(cls, directory: str | os.PathLike[str]) -> Any:
+        path = Path(directory) / CONFIG_NAME
+        if not path.is_file():
+            raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a saved {cls.__name__}")
+        meta = json.loads(path.read_text())
+        if meta.get("model") != cls.__name__:
+            raise ValueError(f"{path} holds a {meta.get('model')!r}, not a {cls.__name__}")
+        return config_from_dict(cls.config_class, meta["config"])
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | os.PathLike[str], device: str | torch.device = "cpu"
+    ) -> Self:
+        config = cls.load_config(directory)
+        weights = Path(directory) / WEIGHTS_NAME
+        if not weights.is_file():
+            raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: the weights are missing")
+        model = cls(config)  # type: ignore[call-arg]
+        module = typing.cast(torch.nn.Module, model)
+        safetensors.torch.load_model(module, weights, strict=True)
+        return module.to(device)  # type: ignore[return-value]
