@@ -232,7 +232,10 @@ class SkillTokenizer(PretrainedMixin, nn.Module):
     def tokens_to_codes(self, tokens: Tensor) -> Tensor:
         self.check_tokens(tokens)
         if isinstance(self.quantizer, FSQ):
-            return self.quantizer.indices_to_codes(tokens)
+            # A lookup in the FSQ grid, in the weights' dtype (FSQ's own indices_to_codes
+            # returns float32 whatever the model's dtype).
+            grid = self.quantizer.implicit_codebook.to(self.action_head.weight.dtype)
+            return self.quantizer.project_out(grid[tokens])
         return self.quantizer.get_output_from_indices(tokens)
 
     def decode_codes(

@@ -7,28 +7,39 @@ sizes match `torch.nn.TransformerEncoderLayer(norm_first=True, activation="gelu"
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from skillquest.nn.dropout import Dropout, dropout
 
-@dataclass
+
 class KVCache:
-    """Keys and values of the positions seen so far, one entry per layer."""
+    """Keys and values of the positions seen so far, per layer, in buffers allocated once
+    for `capacity` positions (appending by concatenation would copy the cache every step)."""
 
-    keys: list[Tensor | None]
-    values: list[Tensor | None]
+    def __init__(self, num_layers: int, capacity: int) -> None:
+        self.capacity = capacity
+        self.length = 0  # positions stored; advanced by Transformer.forward
+        self.keys: list[Tensor | None] = [None] * num_layers
+        self.values: list[Tensor | None] = [None] * num_layers
 
-    @classmethod
-    def empty(cls, num_layers: int) -> KVCache:
-        return cls([None] * num_layers, [None] * num_layers)
-
-    @property
-    def length(self) -> int:
-        k = self.keys[0]
-        return 0 if k is None else k.shape[-2]
+    def store(self, layer: int, k: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
+        """Write the new positions' keys/values; return those of all positions so far."""
+        end = self.length + k.shape[-2]
+        if end > self.capacity:
+            raise ValueError(f"KV cache full: {end} positions for a capacity of {self.capacity}")
+        if self.keys[layer] is None:
+            b, h, _, dh = k.shape
+            self.keys[layer] = k.new_empty(b, h, self.capacity, dh)
+            self.values[layer] = v.new_empty(b, h, self.capacity, dh)
+        keys, values = self.keys[layer], self.values[layer]
+        assert keys is not None and values is not None
+        keys[:, :, self.length : end] = k
+        values[:, :, self.length : end] = v
+        return keys[:, :, :end], values[:, :, :end]
 
 
 def _split_heads(x: Tensor, heads: int) -> Tensor:
@@ -39,6 +50,21 @@ def _split_heads(x: Tensor, heads: int) -> Tensor:
 def _merge_heads(x: Tensor) -> Tensor:
     b, h, n, dh = x.shape
     return x.transpose(1, 2).reshape(b, n, h * dh)
+
+
+def attend(
+    q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None, is_causal: bool, p: float
+) -> Tensor:
+    """Scaled dot-product attention; with dropout on a CPU it spells out the math path so
+    that the attention-weight dropout uses the cheaper mask of `skillquest.nn.dropout`."""
+    if p == 0.0 or q.device.type != "cpu":
+        return F.scaled_dot_product_attention(q, k, v, mask, p, is_causal)
+    scores = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(q.shape[-1]))
+    if is_causal:
+        mask = torch.ones(q.shape[-2], k.shape[-2], dtype=torch.bool, device=q.device).tril()
+    if mask is not None:
+        scores = scores.masked_fill(~mask, float("-inf"))
+    return dropout(scores.softmax(-1), p, True) @ v
 
 
 class SelfAttention(nn.Module):
@@ -61,11 +87,8 @@ class SelfAttention(nn.Module):
         q, k, v = (_split_heads(t, self.heads) for t in self.qkv(x).chunk(3, dim=-1))
         past = 0
         if cache is not None:
-            past_k, past_v = cache.keys[layer], cache.values[layer]
-            if past_k is not None and past_v is not None:
-                past = past_k.shape[-2]
-                k, v = torch.cat([past_k, k], dim=-2), torch.cat([past_v, v], dim=-2)
-            cache.keys[layer], cache.values[layer] = k, v
+            past = cache.length
+            k, v = cache.store(layer, k, v)
         mask, is_causal = None, False
         if causal and past == 0:
             is_causal = x.shape[1] > 1
@@ -73,14 +96,7 @@ class SelfAttention(nn.Module):
             # New positions see all cached ones and the new ones up to themselves.
             q_pos = torch.arange(past, past + x.shape[1], device=x.device)
             mask = torch.arange(k.shape[-2], device=x.device)[None, :] <= q_pos[:, None]
-        y = F.scaled_dot_product_attention(
-            q,
-            k,
-            v,
-            attn_mask=mask,
-            dropout_p=self.dropout if self.training else 0.0,
-            is_causal=is_causal,
-        )
+        y = attend(q, k, v, mask, is_causal, self.dropout if self.training else 0.0)
         return self.out(_merge_heads(y))
 
 
@@ -98,20 +114,19 @@ class CrossAttention(nn.Module):
     def forward(self, x: Tensor, memory: Tensor) -> Tensor:
         q = _split_heads(self.q(x), self.heads)
         k, v = (_split_heads(t, self.heads) for t in self.kv(memory).chunk(2, dim=-1))
-        y = F.scaled_dot_product_attention(
-            q, k, v, dropout_p=self.dropout if self.training else 0.0
-        )
+        y = attend(q, k, v, None, False, self.dropout if self.training else 0.0)
         return self.out(_merge_heads(y))
 
 
-class FeedForward(nn.Sequential):
-    def __init__(self, dim: int, dropout: float, expansion: int = 4) -> None:
-        super().__init__(
-            nn.Linear(dim, expansion * dim),
-            nn.GELU(),
-            nn.Dropout(dropout),
-            nn.Linear(expansion * dim, dim),
-        )
+class FeedForward(nn.Module):
+    def __init__(self, dim: int, p: float, expansion: int = 4) -> None:
+        super().__init__()
+        self.p = p
+        self.fc1 = nn.Linear(dim, expansion * dim)
+        self.fc2 = nn.Linear(expansion * dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(dropout(F.gelu(self.fc1(x)), self.p, self.training))
 
 
 class TransformerBlock(nn.Module):
@@ -127,7 +142,7 @@ class TransformerBlock(nn.Module):
             self.cross_attn = CrossAttention(dim, heads, dropout)
         self.norm_ff = nn.LayerNorm(dim)
         self.ff = FeedForward(dim, dropout)
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
     def forward(
         self,
@@ -164,12 +179,14 @@ class Transformer(nn.Module):
         )
         self.norm = nn.LayerNorm(dim)
 
-    def new_cache(self) -> KVCache:
-        return KVCache.empty(len(self.blocks))
+    def new_cache(self, capacity: int) -> KVCache:
+        return KVCache(len(self.blocks), capacity)
 
     def forward(
         self, x: Tensor, memory: Tensor | None = None, cache: KVCache | None = None
     ) -> Tensor:
         for i, block in enumerate(self.blocks):
             x = block(x, self.causal, memory, cache, i)
+        if cache is not None:
+            cache.length += x.shape[1]
         return self.norm(x)

@@ -47,10 +47,13 @@ class TemporalConv(nn.Module):
             raise ValueError(f"kernel size {kernel_size} is smaller than stride {stride}")
         self.stride = stride
         self.transposed = transposed
-        # Both directions add or remove (kernel - stride) steps; causal puts all on the left.
+        # A strided conv pads (kernel - stride) steps, a transposed one trims as many: causal
+        # pads only the past (left) and trims only the future (right).
         extra = kernel_size - stride
-        self.left = extra if causal else extra // 2
-        self.right = extra - self.left
+        past = extra // 2
+        if causal:
+            past = 0 if transposed else extra
+        self.left, self.right = past, extra - past
         conv = nn.ConvTranspose1d if transposed else nn.Conv1d
         self.conv = conv(in_channels, out_channels, kernel_size, stride)
         self.norm = StepGroupNorm(groups, out_channels)

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from skillquest.nn import Transformer, sinusoidal_positions
+from skillquest.nn.dropout import Dropout
 
 
 class SkillPrior(nn.Module):
@@ -33,7 +34,7 @@ class SkillPrior(nn.Module):
         self.start_token = codebook_size  # the embedding row after the codebook's
         self.token_emb = nn.Embedding(codebook_size + 1, dim)
         self.register_buffer("positions", sinusoidal_positions(num_tokens, dim), False)
-        self.drop = nn.Dropout(embed_dropout)
+        self.drop = Dropout(embed_dropout)
         self.transformer = Transformer(dim, layers, heads, attn_dropout, causal=True)
         self.head = nn.Linear(dim, codebook_size)
 
@@ -60,6 +61,7 @@ class SkillPrior(nn.Module):
         generator: torch.Generator | None,
     ) -> Tensor:
         """One token per row from (B, V) logits: argmax, or top-k sampling at `temperature`."""
+        logits = logits.float()
         if greedy:
             return logits.argmax(-1)
         values, indices = torch.topk(logits / temperature, min(top_k, logits.shape[-1]), -1)
@@ -79,7 +81,7 @@ class SkillPrior(nn.Module):
         """Sample n skill tokens given the context → (tokens (B, n), logits (B, n, V))."""
         b = context.shape[0]
         x = torch.cat([context, self._embed(self._start(b, context.device), 0)], dim=1)
-        cache = self.transformer.new_cache() if use_cache else None
+        cache = self.transformer.new_cache(x.shape[1] + self.num_tokens) if use_cache else None
         tokens, logits = [], []
         for i in range(self.num_tokens):
             h = self.transformer(self.drop(x), cache=cache)[:, -1]

@@ -1,0 +1,67 @@
+import pytest
+import torch
+
+from skillquest.policies.quest import QuestPolicy, quest_config
+from skillquest.tokenizer import SkillTokenizer, TokenizerConfig
+
+TINY_TOKENIZER = {
+    "encoder_dim": 32,
+    "decoder_dim": 32,
+    "encoder_heads": 2,
+    "decoder_heads": 2,
+    "encoder_layers": 1,
+    "decoder_layers": 2,
+    "conv_groups": 4,
+}
+TINY_PRIOR = {"prior_dim": 48, "prior_layers": 2, "prior_heads": 2, "lowdim_embed_dim": 16}
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_threads():
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+
+
+def tiny_tokenizer(**overrides) -> SkillTokenizer:
+    return SkillTokenizer(TokenizerConfig(action_dim=3, **{**TINY_TOKENIZER, **overrides}))
+
+
+def tiny_policy(tokenizer=None, obs_shapes=None, **overrides) -> QuestPolicy:
+    config = quest_config(
+        "paper",
+        action_dim=3,
+        obs_shapes=obs_shapes or {"state": (5,)},
+        tokenizer={**TINY_TOKENIZER, **(tokenizer or {})},
+        **{"num_tasks": 4, **TINY_PRIOR, **overrides},
+    )
+    return QuestPolicy(config)
+
+
+def batch_for(policy: QuestPolicy, b: int = 4, with_actions: bool = True) -> dict:
+    c = policy.config
+    obs = {}
+    for key, shape in c.obs_shapes.items():
+        if len(shape) == 3:
+            obs[key] = torch.randint(0, 256, (b, c.obs_history, *shape), dtype=torch.uint8)
+        else:
+            obs[key] = torch.randn(b, c.obs_history, *shape)
+    batch = {"obs": obs}
+    if c.num_tasks is not None:
+        batch["task_id"] = torch.randint(0, c.num_tasks, (b,))
+    else:
+        batch["task_emb"] = torch.randn(b, c.task_emb_dim)
+    if with_actions:
+        t = c.tokenizer.sequence_length
+        batch["actions"] = smooth_actions(b, t, c.tokenizer.action_dim)
+        batch["action_is_pad"] = torch.zeros(b, t, dtype=torch.bool)
+    return batch
+
+
+def smooth_actions(b: int, t: int, a: int, seed: int = 0) -> torch.Tensor:
+    """Smooth trajectories in [-1, 1]: a random sum of two low-frequency sinusoids."""
+    g = torch.Generator().manual_seed(seed)
+    time = torch.linspace(0, 1, t)[None, :, None]
+    freq = torch.rand(b, 1, a, generator=g) * 2 + 0.5
+    phase = torch.rand(b, 1, a, generator=g) * 6.28
+    amp = torch.rand(b, 1, a, generator=g) * 0.5 + 0.3
+    return (amp * torch.sin(6.28 * freq * time + phase) + 0.1 * torch.cos(3.14 * time)).clamp(-1, 1)
