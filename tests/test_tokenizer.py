@@ -113,7 +113,9 @@ def test_vq_ablation_adds_commitment_loss():
     out = tokenizer(smooth_actions(4, 32, 3))
     assert tokenizer.codebook_size == 64
     assert out.metrics["aux_loss"] > 0
-    assert out.loss.item() == pytest.approx(out.metrics["recon_l1"] + out.metrics["aux_loss"], rel=1e-5)
+    assert out.loss.item() == pytest.approx(
+        out.metrics["recon_l1"] + out.metrics["aux_loss"], rel=1e-5
+    )
 
 
 def test_metrics_count_codebook_usage():
@@ -212,14 +214,14 @@ def test_bad_config_is_refused(fields, message):
 
 
 def test_checkpoint_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match="config.json"):
+    with pytest.raises(FileNotFoundError, match=r"config\.json"):
         SkillTokenizer.from_pretrained(tmp_path)
     tiny_tokenizer().save_pretrained(tmp_path)
     (tmp_path / "model.safetensors").unlink()
-    with pytest.raises(FileNotFoundError, match="model.safetensors"):
+    with pytest.raises(FileNotFoundError, match=r"model\.safetensors"):
         SkillTokenizer.from_pretrained(tmp_path)
     config = json.loads((tmp_path / "config.json").read_text())
     config["config"]["encoder_width"] = 3
     (tmp_path / "config.json").write_text(json.dumps(config))
-    with pytest.raises(ValueError, match="unknown config field.*encoder_width"):
+    with pytest.raises(ValueError, match=r"unknown config field.*encoder_width"):
         SkillTokenizer.load_config(tmp_path)

@@ -45,7 +45,9 @@ def conv_plan(downsample_factor: int) -> tuple[tuple[int, ...], tuple[int, ...]]
     paper's [5, 3, 3] / [2, 2, 1]. F = 1 uses two stride-1 layers, kernels [3, 2].
     """
     if downsample_factor not in DOWNSAMPLE_FACTORS:
-        raise ValueError(f"downsample_factor must be one of {DOWNSAMPLE_FACTORS}, got {downsample_factor}")
+        raise ValueError(
+            f"downsample_factor must be one of {DOWNSAMPLE_FACTORS}, got {downsample_factor}"
+        )
     k = int(math.log2(downsample_factor))
     if k == 0:
         return (3, 2), (1, 1)
@@ -147,7 +149,9 @@ class SkillTokenizer(PretrainedMixin, nn.Module):
                 commitment_weight=c.vq_commitment_weight,
             )
         self.code_proj: nn.Module = (
-            nn.Identity() if c.decoder_dim == c.encoder_dim else nn.Linear(c.encoder_dim, c.decoder_dim)
+            nn.Identity()
+            if c.decoder_dim == c.encoder_dim
+            else nn.Linear(c.encoder_dim, c.decoder_dim)
         )
         if c.decoder_type == "cross_attention":
             self.register_buffer(
@@ -251,7 +255,9 @@ class SkillTokenizer(PretrainedMixin, nn.Module):
         memory = self.code_proj(codes)
         if c.obs_conditioned_decoder:
             if obs_emb is None:
-                raise ValueError("obs_conditioned_decoder: decode needs obs_emb (B, h, decoder_dim)")
+                raise ValueError(
+                    "obs_conditioned_decoder: decode needs obs_emb (B, h, decoder_dim)"
+                )
             memory = torch.cat([obs_emb, memory], dim=1)
         if c.decoder_type == "mirrored":
             return self.action_head(self.decoder(memory)[:, :steps])

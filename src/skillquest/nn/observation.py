@@ -174,7 +174,9 @@ class TaskEncoder(nn.Module):
             if "task_id" not in batch:
                 raise KeyError("the batch needs 'task_id' (B,) for the learned task embedding")
             task_id = batch["task_id"]
-            if task_id.numel() and (task_id.min() < 0 or task_id.max() >= self.embedding.num_embeddings):
+            if task_id.numel() and (
+                task_id.min() < 0 or task_id.max() >= self.embedding.num_embeddings
+            ):
                 raise ValueError(
                     f"task_id {task_id.tolist()} outside [0, {self.embedding.num_embeddings})"
                 )

@@ -97,4 +97,3 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         action = self._queue[torch.arange(b, device=self._queue.device), index]
         self._next += 1
         return action
-

@@ -73,7 +73,8 @@ class QuestPolicy(Policy):
         self.config.stage = stage
         obs_conditioned = self.decoder_obs_proj is not None
         trainable = {
-            "tokenizer": {"tokenizer"} | ({"obs_encoder", "decoder_obs_proj"} if obs_conditioned else set()),
+            "tokenizer": {"tokenizer"}
+            | ({"obs_encoder", "decoder_obs_proj"} if obs_conditioned else set()),
             "prior": {"prior", "obs_encoder", "task_encoder"},
             "finetune": {"prior", "obs_encoder", "task_encoder"},
         }[stage]
@@ -117,7 +118,9 @@ class QuestPolicy(Policy):
         stage = self.config.stage
         if stage == "tokenizer":
             obs_emb = self.encode_obs(batch) if self.decoder_obs_proj is not None else None
-            out = self.tokenizer(actions, self.decoder_obs(obs_emb) if obs_emb is not None else None)
+            out = self.tokenizer(
+                actions, self.decoder_obs(obs_emb) if obs_emb is not None else None
+            )
             return out.loss, out.metrics
 
         self.tokenizer.check_actions(actions)
