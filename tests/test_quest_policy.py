@@ -229,3 +229,15 @@ def test_presets_and_config_round_trip():
     assert small.prior_dim < paper.prior_dim
     data = json.loads(json.dumps(dataclasses.asdict(small)))
     assert config_from_dict(QuestConfig, data) == small
+
+
+def test_top_k_sampling_follows_the_softmax_of_the_top_k():
+    policy = tiny_policy()
+    logits = torch.tensor([[2.0, 1.0, 0.5, 0.0, -1.0, -3.0, 5.0]]).expand(40000, -1)
+    generator = torch.Generator().manual_seed(0)
+    drawn = policy.prior.pick(logits, top_k=5, temperature=1.0, greedy=False, generator=generator)
+    top = torch.topk(logits[0], 5)
+    expected = top.values.softmax(-1)
+    observed = torch.stack([(drawn == i).float().mean() for i in top.indices])
+    torch.testing.assert_close(observed, expected, rtol=0, atol=0.01)
+    assert set(drawn.unique().tolist()) <= set(top.indices.tolist())
