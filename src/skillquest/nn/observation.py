@@ -91,6 +91,23 @@ class ImageEncoder(nn.Module):
         return self.proj(self.spatial_softmax(self.trunk(images)))
 
 
+class Standardize(nn.Module):
+    """(x - mean) / std with statistics from the training data, saved with the weights."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def set_stats(self, mean: Tensor, std: Tensor) -> None:
+        self.mean.copy_(mean)
+        # Constant features (std ~ 0) are only centred.
+        self.std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / self.std
+
+
 class MLPEncoder(nn.Sequential):
     """One low-dimensional key: `layers` linear layers with ReLU between them."""
 
@@ -129,7 +146,9 @@ class ObservationEncoder(nn.Module):
                 encoders[key] = ImageEncoder(shape, image_dim)
                 width += image_dim
             elif len(shape) == 1:
-                encoders[key] = MLPEncoder(shape[0], lowdim_dim, lowdim_layers)
+                encoders[key] = nn.Sequential(
+                    Standardize(shape[0]), MLPEncoder(shape[0], lowdim_dim, lowdim_layers)
+                )
                 width += lowdim_dim
             else:
                 raise ValueError(
@@ -137,6 +156,14 @@ class ObservationEncoder(nn.Module):
                 )
         self.encoders = nn.ModuleDict(encoders)
         self.proj = nn.Linear(width, out_dim)
+
+    def set_stats(self, stats: Mapping[str, Mapping[str, Tensor]]) -> None:
+        """Per-key {'mean', 'std'} of the low-dimensional observations."""
+        for key, encoder in self.encoders.items():
+            if isinstance(encoder, nn.Sequential) and isinstance(encoder[0], Standardize):
+                if key not in stats:
+                    raise KeyError(f"no statistics for observation {key!r}")
+                encoder[0].set_stats(stats[key]["mean"], stats[key]["std"])
 
     def forward(self, obs: Mapping[str, Tensor]) -> Tensor:
         features = []
@@ -153,6 +180,8 @@ class ObservationEncoder(nn.Module):
                     f"got {tuple(x.shape)}"
                 )
             b, h = x.shape[:2]
+            if x.dtype != torch.uint8:
+                x = x.to(self.proj.weight.dtype)
             features.append(encoder(x.flatten(0, 1)).view(b, h, -1))
         return self.proj(torch.cat(features, dim=-1))
 

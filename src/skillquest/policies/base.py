@@ -72,8 +72,11 @@ class Policy(PretrainedMixin, nn.Module, ABC):
             self._next[rows] = self.execution_horizon
 
     @torch.no_grad()
-    def select_action(self, batch: Batch) -> Tensor:
-        """One action per row; rows whose queue is empty get a new chunk, in one call."""
+    def select_action(self, batch: Batch, active: Tensor | None = None) -> Tensor:
+        """One action per row; rows whose queue is empty get a new chunk, in one call.
+
+        `active` (B,) bool: rows to serve; the others (finished episodes) are not replanned
+        and their returned action is meaningless."""
         first = first_tensor(batch)
         b = first.shape[0]
         if self._next is not None and self._next.shape[0] != b:
@@ -84,6 +87,8 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         if self._next is None:
             self._next = torch.full((b,), self.execution_horizon, dtype=torch.long)
         replan = self._next >= self.execution_horizon
+        if active is not None:
+            replan &= active.cpu()
         if replan.any():
             rows = replan.nonzero().squeeze(1)
             sub = batch if len(rows) == b else select_rows(batch, rows.to(first.device))
@@ -93,7 +98,7 @@ class Policy(PretrainedMixin, nn.Module, ABC):
             self._queue[rows.to(chunk.device)] = chunk
             self._next[rows] = 0
         assert self._queue is not None
-        index = self._next.to(self._queue.device)
+        index = self._next.clamp_max(self.execution_horizon - 1).to(self._queue.device)
         action = self._queue[torch.arange(b, device=self._queue.device), index]
         self._next += 1
         return action

@@ -1,0 +1,148 @@
+"""The `skillquest` command: it parses arguments and calls `skillquest.pipeline`.
+
+skillquest demo                                   collect → train → eval, small, CPU
+skillquest collect metaworld --tasks ml45 --out data/metaworld
+skillquest train --data data/metaworld --tasks ml45 --preset paper --run runs/ml45
+skillquest finetune --from runs/ml45 --data data/metaworld --tasks ml45-test --run runs/ml45-5shot
+skillquest eval --run runs/ml45 [--run runs/ml45-seed1 ...] --episodes 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from skillquest.train import TrainConfig
+
+
+def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) -> None:
+    p.add_argument("--data", required=True, help="folder of <task>.hdf5 files")
+    p.add_argument("--tasks", required=True, help="ml45, ml45-test, mt50 or a,b,c")
+    p.add_argument("--run", required=True, help="run folder to create (or resume)")
+    p.add_argument("--obs-keys", default="obs_gt", help="comma-separated observation keys")
+    p.add_argument("--demos", type=int, default=None, help="demos per task (default: all)")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint-every", type=int, default=1000)
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
+    for stage in stage_names:
+        p.add_argument(f"--{stage}-steps", type=int, required=True)
+
+
+def _train_config(args: argparse.Namespace, steps: int) -> TrainConfig:
+    return TrainConfig(
+        steps=steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="skillquest", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="collect → train → eval on a few MetaWorld tasks (CPU)")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--data", default="data/metaworld-demo")
+    d.add_argument("--episodes", type=int, default=20)
+
+    c = sub.add_parser("collect", help="expert demonstrations")
+    c.add_argument("suite", choices=["metaworld"])
+    c.add_argument("--tasks", default="ml45", help="ml45, ml45-test, mt50 or a,b,c")
+    c.add_argument("--out", default="data/metaworld")
+    c.add_argument("--demos", type=int, default=100, help="demos per task")
+    c.add_argument("--noise", type=float, default=0.2, help="std of the Gaussian action noise")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--obs-keys", default="obs_gt,robot_state")
+    c.add_argument("--all-episodes", action="store_true", help="keep failed episodes too")
+    c.add_argument("--workers", type=int, default=2)
+
+    t = sub.add_parser("train", help="QueST stage 1 (tokenizer) then stage 2 (prior)")
+    _add_train_args(t, ("tokenizer", "prior"))
+    t.add_argument("--preset", default="small", choices=["small", "paper"])
+
+    f = sub.add_parser("finetune", help="few-shot fine-tuning of a trained run")
+    f.add_argument("--from", dest="from_run", required=True, help="the pretrained run folder")
+    _add_train_args(f, ("finetune",))
+
+    e = sub.add_parser("eval", help="evaluate trained runs on MetaWorld")
+    e.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
+    e.add_argument("--tasks", default=None, help="default: the run's tasks")
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed", type=int, default=1)
+    e.add_argument("--envs-per-task", type=int, default=10)
+
+    args = parser.parse_args(argv)
+    # Imported here so that `skillquest --help` stays instant.
+    from skillquest import pipeline
+    from skillquest.data.collect import CollectConfig, collect
+    from skillquest.envs.metaworld import task_set
+    from skillquest.evaluate import EvalConfig, results_table
+
+    try:
+        if args.command == "demo":
+            info = pipeline.demo(args.out, args.data, episodes=args.episodes)
+            print(results_table([info]))
+        elif args.command == "collect":
+            files = collect(
+                CollectConfig(
+                    tasks=tuple(task_set(args.tasks)),
+                    out_dir=args.out,
+                    num_demos=args.demos,
+                    noise=args.noise,
+                    seed=args.seed,
+                    obs_keys=tuple(args.obs_keys.split(",")),
+                    successful_only=not args.all_episodes,
+                    workers=args.workers,
+                )
+            )
+            print(f"{len(files)} task files in {args.out}")
+        elif args.command in ("train", "finetune"):
+            run = pipeline.RunConfig(
+                data_dir=args.data,
+                tasks=tuple(task_set(args.tasks)),
+                obs_keys=tuple(args.obs_keys.split(",")),
+                num_demos=args.demos,
+            )
+            if args.command == "train":
+                run = replace(
+                    run,
+                    preset=args.preset,
+                    tokenizer=_train_config(args, args.tokenizer_steps),
+                    prior=_train_config(args, args.prior_steps),
+                )
+                pipeline.train_quest(run, args.run, args.resume)
+            else:
+                run = replace(
+                    run,
+                    finetune_from=args.from_run,
+                    prior=_train_config(args, args.finetune_steps),
+                )
+                pipeline.finetune_quest(run, args.run, args.resume)
+            print(f"policy saved to {Path(args.run) / 'policy'}")
+        elif args.command == "eval":
+            config = EvalConfig(
+                episodes=args.episodes, seed=args.seed, envs_per_task=args.envs_per_task
+            )
+            tasks = tuple(task_set(args.tasks)) if args.tasks else None
+            infos = [pipeline.evaluate_run(r, config, tasks) for r in args.run]
+            print(results_table(infos))
+            print(
+                json.dumps(
+                    {r: i["overall"]["pc_success"] for r, i in zip(args.run, infos, strict=True)}
+                )
+            )
+    except (FileNotFoundError, FileExistsError, KeyError, ValueError) as err:
+        print(f"skillquest {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

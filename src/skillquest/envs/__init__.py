@@ -1,0 +1,1 @@
+"""Benchmark suites: task lists and splits, env factories."""

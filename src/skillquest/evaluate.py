@@ -1,0 +1,181 @@
+"""Batched MetaWorld evaluation: many episodes at once, one policy call per step for all
+live envs; per-task success, `eval_info.json` and a markdown table.
+
+Episode e of a task starts from the layout of seed `episode_seed(eval_seed, e)`, so the
+same seed gives the same layouts whatever the batch composition, and the evaluation
+layouts differ from the collection ones (collection seed 0, evaluation seed 1 by default).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from skillquest.data.collect import episode_seed
+from skillquest.envs import metaworld as mw
+from skillquest.policies.base import Policy
+from skillquest.serialization import atomic_write_text
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 50  # per task (the paper: 50)
+    seed: int = 1
+    max_steps: int = mw.MAX_EPISODE_STEPS
+    envs_per_task: int = 10  # episodes of a task that run at the same time
+
+
+@dataclass
+class _Slot:
+    task: str
+    task_id: int
+    env: object
+    episode: int = -1
+    steps: int = 0
+    history: deque | None = None
+
+
+def evaluate_metaworld(
+    policy: Policy,
+    tasks: Sequence[str],
+    task_ids: dict[str, int],
+    config: EvalConfig,
+    out_dir: str | Path | None = None,
+) -> dict:
+    """Roll out `config.episodes` episodes per task; returns (and writes) eval_info."""
+    obs_keys = tuple(policy.config.obs_shapes)
+    history = policy.config.obs_history
+    policy.eval()
+    torch.manual_seed(config.seed)  # the policy's sampling, so that a rerun is identical
+    slots: list[_Slot] = []
+    pending: dict[str, deque[int]] = {}
+    for task in tasks:
+        pending[task] = deque(range(config.episodes))
+        for _ in range(min(config.envs_per_task, config.episodes)):
+            slots.append(_Slot(task, task_ids[task], mw.make_env(task, config.seed)))
+    results: dict[str, list[tuple[bool, int]]] = {t: [] for t in tasks}
+    task_id = torch.tensor([s.task_id for s in slots])
+    active = torch.zeros(len(slots), dtype=torch.bool)
+    last_state = [np.zeros(39) for _ in slots]
+
+    def start(i: int) -> None:
+        slot = slots[i]
+        if not pending[slot.task]:
+            active[i] = False
+            return
+        slot.episode = pending[slot.task].popleft()
+        state = mw.reset(slot.env, episode_seed(config.seed, slot.episode))
+        slot.steps = 0
+        slot.history = deque([state] * history, maxlen=history)
+        last_state[i] = state
+        active[i] = True
+
+    policy.reset()
+    for i in range(len(slots)):
+        start(i)
+    policy_s = env_s = 0.0
+    env_steps = 0
+    total = len(tasks) * config.episodes
+    began = time.perf_counter()
+    with tqdm(total=total, desc="evaluate", unit="episode") as bar:
+        while active.any():
+            t0 = time.perf_counter()
+            stacked = np.stack([np.stack(list(s.history or [])) for s in slots])  # (S, h, 39)
+            obs = {k: torch.from_numpy(v) for k, v in mw.observations(stacked, obs_keys).items()}
+            actions = policy.select_action({"obs": obs, "task_id": task_id}, active=active)
+            actions = actions.float().cpu().numpy()
+            t1 = time.perf_counter()
+            finished = []
+            for i in active.nonzero().squeeze(1).tolist():
+                slot = slots[i]
+                state, _, _, truncated, info = slot.env.step(actions[i])
+                slot.steps += 1
+                env_steps += 1
+                assert slot.history is not None
+                slot.history.append(state)
+                success = bool(info["success"])
+                if success or truncated or slot.steps >= config.max_steps:
+                    results[slot.task].append((success, slot.steps))
+                    finished.append(i)
+                    bar.update(1)
+            if finished:
+                policy.reset(torch.tensor(finished))
+                for i in finished:
+                    start(i)
+            t2 = time.perf_counter()
+            policy_s += t1 - t0
+            env_s += t2 - t1
+    elapsed = time.perf_counter() - began
+    info = eval_info(results, task_ids)
+    info["overall"].update(
+        eval_s=round(elapsed, 2),
+        env_steps=env_steps,
+        env_steps_per_s=round(env_steps / elapsed, 1),
+        policy_share=round(policy_s / max(policy_s + env_s, 1e-9), 3),
+        config=asdict(config),
+    )
+    if out_dir is not None:
+        write_report(info, Path(out_dir))
+    return info
+
+
+def eval_info(results: dict[str, list[tuple[bool, int]]], task_ids: dict[str, int]) -> dict:
+    """LeRobot-shaped summary: per task (successes, pc_success) and overall."""
+    per_task = []
+    for task, episodes in results.items():
+        successes = [s for s, _ in episodes]
+        per_task.append(
+            {
+                "task": task,
+                "task_id": task_ids[task],
+                "metrics": {"successes": successes, "episode_lengths": [n for _, n in episodes]},
+                "pc_success": 100.0 * float(np.mean(successes)) if successes else float("nan"),
+                "n_episodes": len(successes),
+            }
+        )
+    all_successes = [s for t in per_task for s in t["metrics"]["successes"]]
+    return {
+        "per_task": per_task,
+        "overall": {
+            "pc_success": 100.0 * float(np.mean(all_successes)),
+            "mean_task_pc_success": float(np.mean([t["pc_success"] for t in per_task])),
+            "n_episodes": len(all_successes),
+        },
+    }
+
+
+def write_report(info: dict, out_dir: Path) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "eval_info.json", json.dumps(info, indent=2) + "\n")
+    atomic_write_text(out_dir / "results.md", results_table([info]))
+
+
+def results_table(infos: Sequence[dict]) -> str:
+    """Markdown table of success per task and overall; mean ± standard error over runs."""
+
+    def cell(values: list[float]) -> str:
+        if len(values) == 1:
+            return f"{values[0]:.1f}"
+        sem = float(np.std(values, ddof=1)) / math.sqrt(len(values))
+        return f"{np.mean(values):.1f} ± {sem:.1f}"
+
+    tasks = [t["task"] for t in infos[0]["per_task"]]
+    runs = f" ({len(infos)} runs)" if len(infos) > 1 else ""
+    lines = [f"| task | success %{runs} | episodes |", "|---|---|---|"]
+    for i, task in enumerate(tasks):
+        values = [info["per_task"][i]["pc_success"] for info in infos]
+        lines.append(f"| {task} | {cell(values)} | {infos[0]['per_task'][i]['n_episodes']} |")
+    mean = [info["overall"]["mean_task_pc_success"] for info in infos]
+    lines.append(
+        f"| **mean over tasks** | **{cell(mean)}** | {infos[0]['overall']['n_episodes']} |"
+    )
+    return "\n".join(lines) + "\n"

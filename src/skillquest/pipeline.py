@@ -1,0 +1,145 @@
+"""The recipes behind the CLI: train QueST (tokenizer, then prior), fine-tune it few-shot,
+evaluate a run, and the demo that chains collect → train → eval.
+
+A run folder:
+
+    runs/<name>/config.json              RunConfig: data, tasks, preset, steps
+    runs/<name>/tokenizer/, prior/       each stage's checkpoints and metrics.jsonl
+    runs/<name>/policy/                  the trained policy (config.json + model.safetensors)
+    runs/<name>/eval/                    eval_info.json, results.md
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from skillquest.data.collect import CollectConfig, collect
+from skillquest.data.dataset import DemoDataset
+from skillquest.envs import metaworld as mw
+from skillquest.evaluate import EvalConfig, evaluate_metaworld
+from skillquest.policies.quest import QuestPolicy, quest_config
+from skillquest.serialization import atomic_write_text, config_from_dict
+from skillquest.train import TrainConfig, Trainer
+
+
+@dataclass
+class RunConfig:
+    data_dir: str
+    tasks: tuple[str, ...]
+    obs_keys: tuple[str, ...] = ("obs_gt",)
+    preset: str = "small"
+    num_demos: int | None = None  # per task; None: all
+    tokenizer: TrainConfig = field(default_factory=lambda: TrainConfig(steps=2000))
+    prior: TrainConfig = field(default_factory=lambda: TrainConfig(steps=4000))
+    finetune_from: str | None = None  # a run whose policy this one fine-tunes
+
+
+def task_ids() -> dict[str, int]:
+    """One id per MetaWorld task (all 50), so pretraining and fine-tuning share them."""
+    return {t: i for i, t in enumerate(mw.all_tasks())}
+
+
+def load_dataset(run: RunConfig, sequence_length: int, obs_history: int) -> DemoDataset:
+    files = [Path(run.data_dir) / f"{t}.hdf5" for t in run.tasks]
+    return DemoDataset(files, run.obs_keys, task_ids(), sequence_length, obs_history, run.num_demos)
+
+
+def save_run_config(run: RunConfig, run_dir: Path) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / "config.json", json.dumps(asdict(run), indent=2) + "\n")
+
+
+def load_run_config(run_dir: str | Path) -> RunConfig:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: {run_dir} is not a skillquest run folder")
+    return config_from_dict(RunConfig, json.loads(path.read_text()))
+
+
+def train_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> QuestPolicy:
+    """Stage 1 (tokenizer) then stage 2 (prior, tokenizer frozen); saves runs/<name>/policy."""
+    run_dir = Path(run_dir)
+    save_run_config(run, run_dir)
+    probe = quest_config(
+        run.preset,
+        mw.ACTION_DIM,
+        {k: mw.OBS_KEYS[k] for k in run.obs_keys},
+        num_tasks=len(task_ids()),
+    )
+    dataset = load_dataset(run, probe.tokenizer.sequence_length, probe.obs_history)
+    policy = QuestPolicy(probe)
+    policy.obs_encoder.set_stats(dataset.obs_stats())
+    for stage, train_config in (("tokenizer", run.tokenizer), ("prior", run.prior)):
+        policy.set_stage(stage)
+        Trainer(policy, dataset, train_config, run_dir / stage).run(resume=resume)
+    policy.save_pretrained(run_dir / "policy")
+    return policy
+
+
+def finetune_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> QuestPolicy:
+    """Few-shot: the prior (and the decoder) of a pretrained run on a few demos of new tasks.
+    The observation statistics stay those of the pretraining data."""
+    if run.finetune_from is None:
+        raise ValueError("finetune needs the pretrained run (finetune_from)")
+    run_dir = Path(run_dir)
+    save_run_config(run, run_dir)
+    policy = QuestPolicy.from_pretrained(Path(run.finetune_from) / "policy")
+    c = policy.config
+    dataset = load_dataset(run, c.tokenizer.sequence_length, c.obs_history)
+    policy.set_stage("finetune")
+    Trainer(policy, dataset, run.prior, run_dir / "finetune").run(resume=resume)
+    policy.save_pretrained(run_dir / "policy")
+    return policy
+
+
+def evaluate_run(
+    run_dir: str | Path, config: EvalConfig, tasks: tuple[str, ...] | None = None
+) -> dict:
+    run = load_run_config(run_dir)
+    policy = QuestPolicy.from_pretrained(Path(run_dir) / "policy")
+    return evaluate_metaworld(
+        policy, tasks or run.tasks, task_ids(), config, Path(run_dir) / "eval"
+    )
+
+
+# The demo: easy-to-learn tasks, state observations, the small preset, 2 CPU cores.
+DEMO_TASKS = ("button-press-topdown", "door-open", "drawer-close", "reach", "window-open")
+
+
+def demo(
+    out: str | Path = "runs/demo",
+    data_dir: str | Path = "data/metaworld-demo",
+    tasks: tuple[str, ...] = DEMO_TASKS,
+    num_demos: int = 50,
+    tokenizer_steps: int = 1500,
+    prior_steps: int = 3000,
+    episodes: int = 20,
+    workers: int = 2,
+) -> dict:
+    torch.set_num_threads(2)
+    collect(
+        CollectConfig(
+            tasks=tasks,
+            out_dir=str(data_dir),
+            num_demos=num_demos,
+            obs_keys=("obs_gt",),
+            workers=workers,
+        )
+    )
+    run = RunConfig(
+        data_dir=str(data_dir),
+        tasks=tasks,
+        preset="small",
+        tokenizer=TrainConfig(
+            steps=tokenizer_steps, batch_size=128, lr=1e-3, warmup_steps=100, checkpoint_every=500
+        ),
+        prior=TrainConfig(
+            steps=prior_steps, batch_size=128, lr=1e-3, warmup_steps=100, checkpoint_every=500
+        ),
+    )
+    train_quest(run, out, resume=True)
+    return evaluate_run(out, EvalConfig(episodes=episodes))

@@ -1,0 +1,208 @@
+"""Collection, dataset windows, trainer resume and evaluation on tiny MetaWorld data."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from conftest import TINY_PRIOR, TINY_TOKENIZER
+
+from skillquest.data.collect import CollectConfig, collect
+from skillquest.data.dataset import DemoDataset
+from skillquest.envs import metaworld as mw
+from skillquest.evaluate import EvalConfig, evaluate_metaworld, results_table
+from skillquest.pipeline import task_ids
+from skillquest.policies.quest import QuestPolicy, quest_config
+from skillquest.train import TrainConfig, Trainer, batch_indices
+
+TASKS = ("reach", "button-press-topdown")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    config = CollectConfig(tasks=TASKS, out_dir=str(out), num_demos=3, seed=0, workers=2)
+    return out, collect(config)
+
+
+def test_collect_writes_the_documented_layout(demos):
+    _, files = demos
+    assert [f.name for f in files] == ["reach.hdf5", "button-press-topdown.hdf5"]
+    with h5py.File(files[0]) as f:
+        data = f["data"]
+        assert data.attrs["task"] == "reach" and data.attrs["env_name"] == "reach-v3"
+        assert data.attrs["complete"] and data.attrs["noise"] == 0.2 and data.attrs["seed"] == 0
+        assert sorted(data) == ["demo_0", "demo_1", "demo_2"]
+        demo = data["demo_0"]
+        n = demo.attrs["num_samples"]
+        assert demo["actions"].shape == (n, 4)
+        assert demo["obs/obs_gt"].shape == (n, 39) and demo["obs/robot_state"].shape == (n, 8)
+        assert demo["rewards"].shape == demo["dones"].shape == demo["success"].shape == (n,)
+        assert demo["dones"][-1] and not demo["dones"][:-1].any()
+        assert demo["success"][-1]  # successful episodes only, ending at the first success
+        assert np.abs(demo["actions"][:]).max() <= 1.0
+        assert demo.attrs["layout"].shape[0] >= 3
+        np.testing.assert_array_equal(demo["obs/robot_state"][:, :4], demo["obs/obs_gt"][:, :4])
+
+
+def test_collect_is_reproducible_and_resumable(demos, tmp_path):
+    _, files = demos
+    again = collect(CollectConfig(tasks=("reach",), out_dir=str(tmp_path), num_demos=3, workers=1))
+    with h5py.File(files[0]) as a, h5py.File(again[0]) as b:
+        for name in ("actions", "obs/obs_gt"):
+            np.testing.assert_array_equal(a[f"data/demo_2/{name}"][:], b[f"data/demo_2/{name}"][:])
+    # A complete file is kept as is; a partial one is redone.
+    mtime = again[0].stat().st_mtime_ns
+    (tmp_path / "button-press-topdown.hdf5.partial").write_bytes(b"half a file")
+    collect(CollectConfig(tasks=TASKS, out_dir=str(tmp_path), num_demos=3, workers=1))
+    assert again[0].stat().st_mtime_ns == mtime
+    assert (tmp_path / "button-press-topdown.hdf5").exists()
+    assert not (tmp_path / "button-press-topdown.hdf5.partial").exists()
+    with pytest.raises(FileExistsError, match="other settings"):
+        collect(CollectConfig(tasks=("reach",), out_dir=str(tmp_path), num_demos=4, workers=1))
+
+
+def test_unknown_task_is_refused():
+    with pytest.raises(ValueError, match="unknown MetaWorld task.*pick-plaice"):
+        mw.task_set("reach,pick-plaice")
+    assert len(mw.task_set("ml45")) == 45 and len(mw.task_set("mt50")) == 50
+    assert set(mw.task_set("ml45-test")) == set(mw.ML45_TEST)
+    assert not set(mw.task_set("ml45")) & set(mw.ML45_TEST)
+
+
+def test_windows_padding_and_masks(demos):
+    _, files = demos
+    ds = DemoDataset(files, ("obs_gt",), task_ids(), sequence_length=32, obs_history=2)
+    with h5py.File(files[0]) as f:
+        actions = f["data/demo_0/actions"][:]
+        states = f["data/demo_0/obs/obs_gt"][:]
+    n = len(actions)
+    assert ds.task_id[0] == task_ids()["reach"]
+    # First step: the observation history repeats the first observation.
+    b = ds.batch(torch.tensor([0, 1, n - 1]))
+    np.testing.assert_array_equal(b["obs"]["obs_gt"][0, 0], states[0])
+    np.testing.assert_array_equal(b["obs"]["obs_gt"][0, 1], states[0])
+    np.testing.assert_array_equal(b["obs"]["obs_gt"][1, 0], states[0])
+    np.testing.assert_array_equal(b["obs"]["obs_gt"][1, 1], states[1])
+    np.testing.assert_array_equal(b["actions"][1], actions[1:33])
+    assert not b["action_is_pad"][1].any()
+    # Last step: one real action, then the last action repeated and flagged as padding.
+    np.testing.assert_array_equal(b["actions"][2], np.repeat(actions[-1:], 32, 0))
+    assert not b["action_is_pad"][2, 0] and b["action_is_pad"][2, 1:].all()
+    # The next episode's first window does not see this episode.
+    nxt = ds.batch(torch.tensor([n]))
+    with h5py.File(files[0]) as f:
+        np.testing.assert_array_equal(nxt["obs"]["obs_gt"][0, 0], f["data/demo_1/obs/obs_gt"][0])
+    few = DemoDataset(files, ("obs_gt",), task_ids(), num_demos=1)
+    assert few.num_episodes == 2
+    stats = ds.obs_stats()["obs_gt"]
+    assert stats["mean"].shape == (39,) and (stats["std"] >= 0).all()
+
+
+def test_bad_files_give_clear_errors(demos, tmp_path):
+    _, files = demos
+    ids = task_ids()
+    with pytest.raises(FileNotFoundError, match="missing.hdf5"):
+        DemoDataset([tmp_path / "missing.hdf5"], ("obs_gt",), ids)
+    corrupt = tmp_path / "corrupt.hdf5"
+    corrupt.write_bytes(files[0].read_bytes()[:2000])
+    with pytest.raises(ValueError, match="corrupt.hdf5"):
+        DemoDataset([corrupt], ("obs_gt",), ids)
+    with pytest.raises(KeyError, match="no 'camera'"):
+        DemoDataset(files, ("camera",), ids)
+    odd = tmp_path / "odd.hdf5"
+    with h5py.File(odd, "w") as f:
+        f["data/demo_0/actions"] = np.zeros((10, 7), np.float32)
+        f["data/demo_0/obs/obs_gt"] = np.zeros((10, 39), np.float32)
+        f["data"].attrs["task"] = "reach"
+    with pytest.raises(ValueError, match="odd.hdf5: actions are 7-d"):
+        DemoDataset([files[0], odd], ("obs_gt",), ids)
+    with pytest.raises(ValueError, match="fewer than the 5"):
+        DemoDataset(files, ("obs_gt",), ids, num_demos=5)
+
+
+def small_policy(dataset: DemoDataset) -> QuestPolicy:
+    config = quest_config(
+        "paper",
+        4,
+        dataset.obs_shapes,
+        num_tasks=len(task_ids()),
+        tokenizer=TINY_TOKENIZER,
+        **TINY_PRIOR,
+    )
+    policy = QuestPolicy(config)
+    policy.obs_encoder.set_stats(dataset.obs_stats())
+    return policy
+
+
+def test_batches_are_a_function_of_the_step():
+    a = batch_indices(100, 16, seed=3, step=9)
+    assert torch.equal(a, batch_indices(100, 16, seed=3, step=9))
+    assert not torch.equal(a, batch_indices(100, 16, seed=3, step=10))
+    epoch = torch.cat([batch_indices(100, 20, 0, s) for s in range(5)])
+    assert sorted(epoch.tolist()) == list(range(100))
+
+
+def test_resumed_run_ends_with_the_same_weights(demos, tmp_path):
+    _, files = demos
+    ds = DemoDataset(files, ("obs_gt",), task_ids())
+    config = TrainConfig(steps=6, batch_size=8, lr=1e-3, checkpoint_every=3, log_every=1)
+
+    def fresh(stage):
+        torch.manual_seed(0)
+        policy = small_policy(ds)
+        policy.set_stage(stage)
+        return policy
+
+    for stage in ("tokenizer", "finetune"):
+        straight = Trainer(fresh(stage), ds, config, tmp_path / f"a-{stage}").run()
+
+        class Killed(Exception):
+            pass
+
+        killed = Trainer(fresh(stage), ds, config, tmp_path / f"b-{stage}")
+        original = killed.train_step
+
+        def dies_at_step_5(batch, original=original, trainer=killed):
+            if trainer.step == 4:
+                raise Killed
+            return original(batch)
+
+        killed.train_step = dies_at_step_5
+        with pytest.raises(Killed):
+            killed.run()
+        with pytest.raises(FileExistsError, match="resume"):
+            Trainer(fresh(stage), ds, config, tmp_path / f"b-{stage}").run()
+        torch.manual_seed(123)  # the resumed process starts from another RNG state
+        resumed = Trainer(fresh(stage), ds, config, tmp_path / f"b-{stage}").run(resume=True)
+        for (name, a), (_, b) in zip(
+            straight.state_dict().items(), resumed.state_dict().items(), strict=True
+        ):
+            assert torch.equal(a, b), (stage, name)
+        rows = [json.loads(x) for x in (tmp_path / f"a-{stage}" / "metrics.jsonl").open()]
+        assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+
+
+def test_eval_returns_per_task_success_and_writes_eval_info(demos, tmp_path):
+    _, files = demos
+    ds = DemoDataset(files, ("obs_gt",), task_ids())
+    policy = small_policy(ds)
+    config = EvalConfig(episodes=3, seed=1, max_steps=40, envs_per_task=2)
+    info = evaluate_metaworld(policy, TASKS, task_ids(), config, tmp_path / "eval")
+    assert [t["task"] for t in info["per_task"]] == list(TASKS)
+    for task in info["per_task"]:
+        assert task["n_episodes"] == 3
+        assert all(0 < n <= 40 for n in task["metrics"]["episode_lengths"])
+    assert info["overall"]["n_episodes"] == 6
+    assert 0 <= info["overall"]["policy_share"] <= 1
+    saved = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert saved["overall"]["n_episodes"] == 6
+    assert "| reach |" in (tmp_path / "eval" / "results.md").read_text()
+    # The same seed gives the same episodes.
+    again = evaluate_metaworld(policy, TASKS, task_ids(), config)
+    assert [t["metrics"] for t in again["per_task"]] != [] and again["per_task"][0]["metrics"][
+        "episode_lengths"
+    ] == info["per_task"][0]["metrics"]["episode_lengths"]
+    table = results_table([info, again])
+    assert "±" in table and "mean over tasks" in table
