@@ -206,3 +206,28 @@ def test_eval_returns_per_task_success_and_writes_eval_info(demos, tmp_path):
     ] == info["per_task"][0]["metrics"]["episode_lengths"]
     table = results_table([info, again])
     assert "±" in table and "mean over tasks" in table
+
+
+def test_cli_train_finetune_eval(demos, tmp_path, capsys):
+    from skillquest.cli import main
+
+    data, _ = demos
+    run = tmp_path / "run"
+    common = ["--data", str(data), "--batch-size", "8", "--checkpoint-every", "2"]
+    train = ["train", *common, "--tasks", "reach", "--run", str(run), "--tokenizer-steps", "2"]
+    assert main([*train, "--prior-steps", "2"]) == 0
+    assert (run / "policy" / "model.safetensors").exists()
+    assert json.loads((run / "config.json").read_text())["tasks"] == ["reach"]
+    # Run again without --resume: refused, with a message saying how to continue.
+    assert main([*train, "--prior-steps", "2"]) == 2
+    assert "resume" in capsys.readouterr().err
+    fewshot = tmp_path / "fewshot"
+    args = ["finetune", "--from", str(run), *common, "--tasks", "button-press-topdown"]
+    assert main([*args, "--run", str(fewshot), "--demos", "1", "--finetune-epochs", "1"]) == 0
+    assert (fewshot / "finetune" / "metrics.jsonl").exists()
+    assert main(["eval", "--run", str(fewshot), "--episodes", "1", "--envs-per-task", "1"]) == 0
+    assert "button-press-topdown" in capsys.readouterr().out
+    assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
+    bad = ["train", *common, "--tasks", "nope", "--run", str(tmp_path / "x")]
+    assert main([*bad, "--tokenizer-steps", "1", "--prior-steps", "1"]) == 2
+    assert "unknown MetaWorld task" in capsys.readouterr().err

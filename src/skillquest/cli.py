@@ -30,12 +30,17 @@ def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) ->
     p.add_argument("--checkpoint-every", type=int, default=1000)
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
     for stage in stage_names:
-        p.add_argument(f"--{stage}-steps", type=int, required=True)
+        p.add_argument(f"--{stage}-steps", type=int, default=None)
+        p.add_argument(f"--{stage}-epochs", type=int, default=None)
 
 
-def _train_config(args: argparse.Namespace, steps: int) -> TrainConfig:
+def _train_config(args: argparse.Namespace, stage: str) -> TrainConfig:
+    steps, epochs = getattr(args, f"{stage}_steps"), getattr(args, f"{stage}_epochs")
+    if (steps is None) == (epochs is None):
+        raise ValueError(f"give one of --{stage}-steps or --{stage}-epochs")
     return TrainConfig(
-        steps=steps,
+        steps=steps or 0,
+        epochs=epochs,
         batch_size=args.batch_size,
         lr=args.lr,
         seed=args.seed,
@@ -114,15 +119,15 @@ def main(argv: list[str] | None = None) -> int:
                 run = replace(
                     run,
                     preset=args.preset,
-                    tokenizer=_train_config(args, args.tokenizer_steps),
-                    prior=_train_config(args, args.prior_steps),
+                    tokenizer=_train_config(args, "tokenizer"),
+                    prior=_train_config(args, "prior"),
                 )
                 pipeline.train_quest(run, args.run, args.resume)
             else:
                 run = replace(
                     run,
                     finetune_from=args.from_run,
-                    prior=_train_config(args, args.finetune_steps),
+                    prior=_train_config(args, "finetune"),
                 )
                 pipeline.finetune_quest(run, args.run, args.resume)
             print(f"policy saved to {Path(args.run) / 'policy'}")

@@ -64,14 +64,14 @@ def train_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Qu
     """Stage 1 (tokenizer) then stage 2 (prior, tokenizer frozen); saves runs/<name>/policy."""
     run_dir = Path(run_dir)
     save_run_config(run, run_dir)
-    probe = quest_config(
+    config = quest_config(
         run.preset,
         mw.ACTION_DIM,
         {k: mw.OBS_KEYS[k] for k in run.obs_keys},
         num_tasks=len(task_ids()),
     )
-    dataset = load_dataset(run, probe.tokenizer.sequence_length, probe.obs_history)
-    policy = QuestPolicy(probe)
+    dataset = load_dataset(run, config.tokenizer.sequence_length, config.obs_history)
+    policy = QuestPolicy(config)
     policy.obs_encoder.set_stats(dataset.obs_stats())
     for stage, train_config in (("tokenizer", run.tokenizer), ("prior", run.prior)):
         policy.set_stage(stage)
@@ -115,8 +115,8 @@ def demo(
     data_dir: str | Path = "data/metaworld-demo",
     tasks: tuple[str, ...] = DEMO_TASKS,
     num_demos: int = 50,
-    tokenizer_steps: int = 1500,
-    prior_steps: int = 3000,
+    tokenizer_steps: int = 1000,
+    prior_steps: int = 2000,
     episodes: int = 20,
     workers: int = 2,
 ) -> dict:

@@ -20,7 +20,7 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,8 @@ from skillquest.serialization import atomic_write_text
 
 @dataclass
 class TrainConfig:
-    steps: int = 10_000
+    steps: int = 10_000  # ignored when `epochs` is given
+    epochs: int | None = None  # passes over the dataset's windows (the paper's few-shot: 100)
     batch_size: int = 256
     lr: float = 1e-4
     min_lr: float = 1e-5
@@ -75,6 +76,9 @@ class Trainer:
     def __init__(
         self, policy: Policy, dataset: DemoDataset, config: TrainConfig, stage_dir: str | Path
     ) -> None:
+        if config.epochs is not None:
+            per_epoch = math.ceil(len(dataset) / config.batch_size)
+            config = replace(config, steps=config.epochs * per_epoch)
         self.policy, self.dataset, self.config = policy, dataset, config
         self.dir = Path(stage_dir)
         named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
