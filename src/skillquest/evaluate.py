@@ -32,6 +32,7 @@ class EvalConfig:
     seed: int = 1
     max_steps: int = mw.MAX_EPISODE_STEPS
     envs_per_task: int = 10  # episodes of a task that run at the same time
+    videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
 
 
 @dataclass
@@ -41,7 +42,8 @@ class _Slot:
     env: object
     episode: int = -1
     steps: int = 0
-    history: deque | None = None
+    history: deque | None = None  # the last h observation dicts
+    frames: list | None = None  # (3, H, W) images of a recorded episode
 
 
 def evaluate_metaworld(
@@ -52,7 +54,10 @@ def evaluate_metaworld(
     out_dir: str | Path | None = None,
 ) -> dict:
     """Roll out `config.episodes` episodes per task; returns (and writes) eval_info."""
-    obs_keys = tuple(policy.config.obs_shapes)
+    shapes = policy.config.obs_shapes
+    obs_keys = tuple(shapes)
+    image_keys = [k for k in obs_keys if len(shapes[k]) == 3]
+    image_size = shapes[image_keys[0]][-1] if image_keys else 128
     history = policy.config.obs_history
     policy.eval()
     torch.manual_seed(config.seed)  # the policy's sampling, so that a rerun is identical
@@ -61,11 +66,11 @@ def evaluate_metaworld(
     for task in tasks:
         pending[task] = deque(range(config.episodes))
         for _ in range(min(config.envs_per_task, config.episodes)):
-            slots.append(_Slot(task, task_ids[task], mw.make_env(task, config.seed)))
+            env = mw.make_env(task, config.seed, obs_keys, image_size)
+            slots.append(_Slot(task, task_ids[task], env))
     results: dict[str, list[tuple[bool, int]]] = {t: [] for t in tasks}
     task_id = torch.tensor([s.task_id for s in slots])
     active = torch.zeros(len(slots), dtype=torch.bool)
-    last_state = [np.zeros(39) for _ in slots]
 
     def start(i: int) -> None:
         slot = slots[i]
@@ -75,8 +80,10 @@ def evaluate_metaworld(
         slot.episode = pending[slot.task].popleft()
         state = mw.reset(slot.env, episode_seed(config.seed, slot.episode))
         slot.steps = 0
-        slot.history = deque([state] * history, maxlen=history)
-        last_state[i] = state
+        obs = mw.observe(slot.env, state, obs_keys)
+        slot.history = deque([obs] * history, maxlen=history)
+        record = bool(image_keys) and slot.episode < config.videos
+        slot.frames = [obs[image_keys[0]]] if record else None
         active[i] = True
 
     policy.reset()
@@ -89,8 +96,10 @@ def evaluate_metaworld(
     with tqdm(total=total, desc="evaluate", unit="episode") as bar:
         while active.any():
             t0 = time.perf_counter()
-            stacked = np.stack([np.stack(list(s.history or [])) for s in slots])  # (S, h, 39)
-            obs = {k: torch.from_numpy(v) for k, v in mw.observations(stacked, obs_keys).items()}
+            obs = {
+                k: torch.from_numpy(np.stack([[o[k] for o in s.history or ()] for s in slots]))
+                for k in obs_keys
+            }  # each (S, h, ...)
             actions = policy.select_action({"obs": obs, "task_id": task_id}, active=active)
             actions = actions.float().cpu().numpy()
             t1 = time.perf_counter()
@@ -101,10 +110,16 @@ def evaluate_metaworld(
                 slot.steps += 1
                 env_steps += 1
                 assert slot.history is not None
-                slot.history.append(state)
+                obs_now = mw.observe(slot.env, state, obs_keys)
+                slot.history.append(obs_now)
+                if slot.frames is not None:
+                    slot.frames.append(obs_now[image_keys[0]])
                 success = bool(info["success"])
                 if success or truncated or slot.steps >= config.max_steps:
                     results[slot.task].append((success, slot.steps))
+                    if slot.frames is not None and out_dir is not None:
+                        name = f"{slot.task}_ep{slot.episode}_{'success' if success else 'fail'}"
+                        write_video(Path(out_dir) / "videos" / f"{name}.mp4", slot.frames)
                     finished.append(i)
                     bar.update(1)
             if finished:
@@ -126,6 +141,16 @@ def evaluate_metaworld(
     if out_dir is not None:
         write_report(info, Path(out_dir))
     return info
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
+    """(3, H, W) uint8 frames → mp4 (needs the `video` extra: imageio with ffmpeg)."""
+    try:
+        import imageio.v2 as imageio
+    except ImportError as e:
+        raise ImportError("videos need imageio: pip install 'skillquest[video]'") from e
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimwrite(path, [f.transpose(1, 2, 0) for f in frames], fps=fps)
 
 
 def eval_info(results: dict[str, list[tuple[bool, int]]], task_ids: dict[str, int]) -> dict:

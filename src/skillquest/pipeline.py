@@ -32,6 +32,7 @@ class RunConfig:
     tasks: tuple[str, ...]
     obs_keys: tuple[str, ...] = ("obs_gt",)
     preset: str = "small"
+    image_size: int = 128  # of <camera>_rgb observations
     num_demos: int | None = None  # per task; None: all
     tokenizer: TrainConfig = field(default_factory=lambda: TrainConfig(steps=2000))
     prior: TrainConfig = field(default_factory=lambda: TrainConfig(steps=4000))
@@ -67,7 +68,7 @@ def train_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Qu
     config = quest_config(
         run.preset,
         mw.ACTION_DIM,
-        {k: mw.OBS_KEYS[k] for k in run.obs_keys},
+        {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys},
         num_tasks=len(task_ids()),
     )
     dataset = load_dataset(run, config.tokenizer.sequence_length, config.obs_history)

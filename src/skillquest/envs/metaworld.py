@@ -63,8 +63,9 @@ def task_set(name_or_list: str | list[str] | tuple[str, ...]) -> list[str]:
     return tasks
 
 
-def make_env(task: str, seed: int) -> Any:
-    """A goal-observable v3 env whose every reset draws a new layout from `seed`'s RNG."""
+def make_env(task: str, seed: int, obs_keys: tuple[str, ...] = (), image_size: int = 128) -> Any:
+    """A goal-observable v3 env whose every reset draws a new layout from `seed`'s RNG,
+    with a renderer for each `<camera>_rgb` key among `obs_keys`."""
     _quiet()
     import metaworld
 
@@ -76,7 +77,57 @@ def make_env(task: str, seed: int) -> Any:
     env.seeded_rand_vec = True
     env.seed(seed)
     env.observation_space = env.sawyer_observation_space
+    for key in obs_keys:
+        if key not in OBS_KEYS:
+            add_camera(env, camera_of(key), image_size)
     return env
+
+
+CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
+
+
+def camera_of(key: str) -> str:
+    """The camera of an image key `<camera>_rgb`."""
+    camera = key.removesuffix("_rgb")
+    if not key.endswith("_rgb") or camera not in CAMERAS:
+        raise ValueError(
+            f"unknown MetaWorld observation key {key!r}: use {sorted(OBS_KEYS)} or "
+            f"<camera>_rgb with a camera among {CAMERAS}"
+        )
+    return camera
+
+
+def obs_shape(key: str, image_size: int = 128) -> tuple[int, ...]:
+    if key in OBS_KEYS:
+        return OBS_KEYS[key]
+    camera_of(key)
+    return (3, image_size, image_size)
+
+
+def add_camera(env: Any, camera: str, size: int = 128) -> None:
+    """Make `render_camera(env, camera)` give (3, size, size) uint8 images.
+
+    Shadows and anti-aliasing are off: with Mesa's software EGL that renders 20-30 frames/s
+    at 128x128 instead of ~6."""
+    if camera not in CAMERAS:
+        raise ValueError(f"unknown MetaWorld camera {camera!r}; known: {CAMERAS}")
+    from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
+
+    env.model.vis.quality.shadowsize = 0
+    env.model.vis.quality.offsamples = 0
+    env.render_mode = "rgb_array"
+    renderers = getattr(env, "_skillquest_renderers", {})
+    renderers[camera] = MujocoRenderer(
+        env.model, env.data, width=size, height=size, camera_name=camera
+    )
+    env._skillquest_renderers = renderers
+
+
+def render_camera(env: Any, camera: str) -> np.ndarray:
+    image = env._skillquest_renderers[camera].render("rgb_array")
+    if camera == "corner2":  # it renders upside down
+        image = image[::-1, ::-1]
+    return np.ascontiguousarray(image.transpose(2, 0, 1))
 
 
 def reset(env: Any, seed: int) -> np.ndarray:
@@ -97,16 +148,15 @@ def expert(task: str) -> Any:
     return ENV_POLICY_MAP[f"{task}-v3"]()
 
 
-def observations(state: np.ndarray, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """The observation keys of one (39,) state, or a stack (..., 39) of them."""
+def observe(env: Any, state: np.ndarray, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """One step's observations: state keys cut from the (39,) state, `<camera>_rgb` keys
+    rendered as (3, H, W) uint8."""
     out = {}
     for key in keys:
         if key == "obs_gt":
             out[key] = state.astype(np.float32)
         elif key == "robot_state":
-            out[key] = np.concatenate([state[..., 0:4], state[..., 18:22]], -1).astype(np.float32)
+            out[key] = np.concatenate([state[0:4], state[18:22]]).astype(np.float32)
         else:
-            raise ValueError(
-                f"unknown MetaWorld observation key {key!r}; known: {sorted(OBS_KEYS)}"
-            )
+            out[key] = render_camera(env, camera_of(key))
     return out

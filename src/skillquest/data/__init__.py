@@ -1,0 +1,1 @@
+"""Demonstration files, windows of actions and observations, expert collection."""

@@ -1,0 +1,148 @@
+"""Demonstration windows: for every step, the next T actions and the last h observations.
+
+Actions past the end of an episode repeat its last action and are flagged in
+`action_is_pad`; observations before its start repeat its first one. Everything is held in
+memory as one array per key, so a batch is a few gathers (`DemoDataset.batch`).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from torch import Tensor
+
+
+class DemoDataset:
+    def __init__(
+        self,
+        files: Sequence[str | os.PathLike[str]],
+        obs_keys: Sequence[str],
+        task_ids: Mapping[str, int],
+        sequence_length: int = 32,
+        obs_history: int = 1,
+        num_demos: int | None = None,
+    ) -> None:
+        """`files`: one HDF5 file per task (`data/demo_i/...`); `task_ids`: the task-id of
+        each file's task (its `data.attrs['task']`, else its file name); `num_demos`: use
+        only the first n demos of each file (e.g. 5 for few-shot)."""
+        if not files:
+            raise ValueError("no demonstration files given")
+        self.obs_keys = tuple(obs_keys)
+        self.sequence_length = sequence_length
+        self.obs_history = obs_history
+        actions, obs, task_of_step, starts, ends = [], {k: [] for k in self.obs_keys}, [], [], []
+        self.tasks: list[str] = []
+        offset = 0
+        for file in files:
+            task, episodes = _read_file(Path(file), self.obs_keys, num_demos)
+            if task not in task_ids:
+                raise ValueError(
+                    f"{file}: task {task!r} has no task id (known: {sorted(task_ids)})"
+                )
+            self.tasks.append(task)
+            for ep_actions, ep_obs in episodes:
+                if actions and ep_actions.shape[1] != actions[0].shape[1]:
+                    raise ValueError(
+                        f"{file}: actions are {ep_actions.shape[1]}-d, other files' are "
+                        f"{actions[0].shape[1]}-d"
+                    )
+                n = len(ep_actions)
+                actions.append(ep_actions)
+                for key in self.obs_keys:
+                    obs[key].append(ep_obs[key])
+                task_of_step.append(np.full(n, task_ids[task], dtype=np.int64))
+                starts.append(np.full(n, offset, dtype=np.int64))
+                ends.append(np.full(n, offset + n - 1, dtype=np.int64))
+                offset += n
+        self.actions = torch.from_numpy(np.concatenate(actions)).float()
+        self.obs = {k: torch.from_numpy(np.concatenate(v)) for k, v in obs.items()}
+        self.task_id = torch.from_numpy(np.concatenate(task_of_step))
+        self.episode_start = torch.from_numpy(np.concatenate(starts))
+        self.episode_end = torch.from_numpy(np.concatenate(ends))
+        self.num_episodes = len(actions)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @property
+    def action_dim(self) -> int:
+        return self.actions.shape[1]
+
+    @property
+    def obs_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {k: tuple(v.shape[1:]) for k, v in self.obs.items()}
+
+    def batch(self, index: Tensor) -> dict:
+        """The windows starting at the global steps `index` (B,), in the batch format."""
+        t = torch.arange(self.sequence_length)
+        future = index[:, None] + t
+        end = self.episode_end[index][:, None]
+        past = index[:, None] - (self.obs_history - 1) + torch.arange(self.obs_history)
+        past = torch.maximum(past, self.episode_start[index][:, None])
+        return {
+            "obs": {k: v[past] for k, v in self.obs.items()},
+            "actions": self.actions[torch.minimum(future, end)],
+            "action_is_pad": future > end,
+            "task_id": self.task_id[index],
+        }
+
+    def obs_stats(self) -> dict[str, dict[str, Tensor]]:
+        """Per-key mean and standard deviation of the low-dimensional observations."""
+        stats = {}
+        for key, value in self.obs.items():
+            if value.ndim == 2:
+                value = value.double()
+                stats[key] = {"mean": value.mean(0).float(), "std": value.std(0).float()}
+        return stats
+
+
+def _read_file(
+    path: Path, obs_keys: tuple[str, ...], num_demos: int | None
+) -> tuple[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]]:
+    if not path.is_file():
+        raise FileNotFoundError(f"demonstration file {path} does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {e}") from e
+    with f:
+        if "data" not in f:
+            raise KeyError(f"{path}: no 'data' group (expected data/demo_i/...)")
+        data = f["data"]
+        task = str(data.attrs.get("task", path.stem))
+        names = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k[5:]))
+        if num_demos is not None:
+            if len(names) < num_demos:
+                raise ValueError(f"{path}: {len(names)} demos, fewer than the {num_demos} asked")
+            names = names[:num_demos]
+        if not names:
+            raise ValueError(f"{path}: no demos in data/")
+        episodes = []
+        for name in names:
+            demo = data[name]
+            try:
+                actions = np.asarray(demo["actions"], dtype=np.float32)
+                obs = {}
+                for key in obs_keys:
+                    if key not in demo["obs"]:
+                        raise KeyError(
+                            f"{path}: data/{name}/obs has no {key!r} (it has {sorted(demo['obs'])})"
+                        )
+                    obs[key] = np.asarray(demo["obs"][key])
+            except OSError as e:
+                raise ValueError(f"{path}: data/{name} cannot be read (truncated?): {e}") from e
+            if actions.ndim != 2 or not np.isfinite(actions).all():
+                raise ValueError(f"{path}: data/{name}/actions is not a finite (T, A) array")
+            for key, value in obs.items():
+                if len(value) != len(actions):
+                    raise ValueError(
+                        f"{path}: data/{name}/obs/{key} has {len(value)} steps, "
+                        f"actions {len(actions)}"
+                    )
+            episodes.append((actions, obs))
+    return task, episodes
