@@ -24,8 +24,9 @@ def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) ->
     p.add_argument("--run", required=True, help="run folder to create (or resume)")
     p.add_argument("--obs-keys", default="obs_gt", help="comma-separated observation keys")
     p.add_argument("--demos", type=int, default=None, help="demos per task (default: all)")
-    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--grad-clip", type=float, default=100.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=1000)
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
@@ -43,6 +44,7 @@ def _train_config(args: argparse.Namespace, stage: str) -> TrainConfig:
         epochs=epochs,
         batch_size=args.batch_size,
         lr=args.lr,
+        grad_clip=args.grad_clip,
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
     )
@@ -64,7 +66,10 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--demos", type=int, default=100, help="demos per task")
     c.add_argument("--noise", type=float, default=0.2, help="std of the Gaussian action noise")
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--obs-keys", default="obs_gt,robot_state")
+    c.add_argument(
+        "--obs-keys", default="obs_gt,robot_state", help="also <camera>_rgb, e.g. corner2_rgb"
+    )
+    c.add_argument("--image-size", type=int, default=128)
     c.add_argument("--all-episodes", action="store_true", help="keep failed episodes too")
     c.add_argument("--workers", type=int, default=2)
 
@@ -82,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--episodes", type=int, default=50)
     e.add_argument("--seed", type=int, default=1)
     e.add_argument("--envs-per-task", type=int, default=10)
+    e.add_argument("--videos", type=int, default=0, help="mp4s per task (camera policies)")
 
     args = parser.parse_args(argv)
     # Imported here so that `skillquest --help` stays instant.
@@ -103,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                     noise=args.noise,
                     seed=args.seed,
                     obs_keys=tuple(args.obs_keys.split(",")),
+                    image_size=args.image_size,
                     successful_only=not args.all_episodes,
                     workers=args.workers,
                 )
@@ -133,7 +140,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"policy saved to {Path(args.run) / 'policy'}")
         elif args.command == "eval":
             config = EvalConfig(
-                episodes=args.episodes, seed=args.seed, envs_per_task=args.envs_per_task
+                episodes=args.episodes,
+                seed=args.seed,
+                envs_per_task=args.envs_per_task,
+                videos=args.videos,
             )
             tasks = tuple(task_set(args.tasks)) if args.tasks else None
             infos = [pipeline.evaluate_run(r, config, tasks) for r in args.run]

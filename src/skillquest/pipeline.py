@@ -109,6 +109,15 @@ def evaluate_run(
 
 # The demo: easy-to-learn tasks, state observations, the small preset, 2 CPU cores.
 DEMO_TASKS = ("button-press-topdown", "door-open", "drawer-close", "reach", "window-open")
+# A higher learning rate than the paper's 1e-4, with warmup and tighter clipping, so that a
+# small model trains in minutes.
+DEMO_TRAINING = {
+    "batch_size": 128,
+    "lr": 1e-3,
+    "warmup_steps": 100,
+    "grad_clip": 1.0,
+    "checkpoint_every": 500,
+}
 
 
 def demo(
@@ -135,12 +144,8 @@ def demo(
         data_dir=str(data_dir),
         tasks=tasks,
         preset="small",
-        tokenizer=TrainConfig(
-            steps=tokenizer_steps, batch_size=128, lr=1e-3, warmup_steps=100, checkpoint_every=500
-        ),
-        prior=TrainConfig(
-            steps=prior_steps, batch_size=128, lr=1e-3, warmup_steps=100, checkpoint_every=500
-        ),
+        tokenizer=TrainConfig(steps=tokenizer_steps, **DEMO_TRAINING),
+        prior=TrainConfig(steps=prior_steps, **DEMO_TRAINING),
     )
     train_quest(run, out, resume=True)
     return evaluate_run(out, EvalConfig(episodes=episodes))

@@ -34,14 +34,15 @@ from skillquest.serialization import atomic_write_text
 
 @dataclass
 class TrainConfig:
+    # The authors' values: 100 epochs, batch 128, AdamW 1e-4 (wd 1e-4), cosine to 1e-5, clip 100.
     steps: int = 10_000  # ignored when `epochs` is given
-    epochs: int | None = None  # passes over the dataset's windows (the paper's few-shot: 100)
-    batch_size: int = 256
+    epochs: int | None = None  # passes over the dataset's windows
+    batch_size: int = 128
     lr: float = 1e-4
     min_lr: float = 1e-5
     weight_decay: float = 1e-4
     warmup_steps: int = 0
-    grad_clip: float = 1.0
+    grad_clip: float = 100.0
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 1_000

@@ -13,10 +13,15 @@ Facts about MetaWorld 3.x this module is built around:
 
 from __future__ import annotations
 
+import os
 import warnings
 from typing import Any
 
 import numpy as np
+
+# Headless machines render offscreen with EGL (Mesa's software EGL without a GPU); it must be
+# chosen before mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 MAX_EPISODE_STEPS = 500
 ACTION_DIM = 4

@@ -1,0 +1,31 @@
+"""Camera observations: rendered offscreen (software EGL on a CPU), stored as uint8 images."""
+
+import h5py
+import numpy as np
+import torch
+
+from skillquest.data.collect import CollectConfig, collect
+from skillquest.data.dataset import DemoDataset
+from skillquest.envs import metaworld as mw
+from skillquest.pipeline import task_ids
+
+
+def test_collect_and_read_camera_images(tmp_path):
+    config = CollectConfig(
+        tasks=("reach",),
+        out_dir=str(tmp_path),
+        num_demos=1,
+        obs_keys=("robot_state", "corner2_rgb"),
+        image_size=32,
+        workers=1,
+    )
+    (path,) = collect(config)
+    with h5py.File(path) as f:
+        images = f["data/demo_0/obs/corner2_rgb"][:]
+        n = f["data/demo_0"].attrs["num_samples"]
+    assert images.shape == (n, 3, 32, 32) and images.dtype == np.uint8
+    assert images.std() > 5  # a scene, not a blank frame
+    ds = DemoDataset([path], ("corner2_rgb",), task_ids())
+    batch = ds.batch(torch.tensor([0, n - 1]))
+    assert batch["obs"]["corner2_rgb"].shape == (2, 1, 3, 32, 32)
+    assert mw.obs_shape("corner2_rgb", 32) == (3, 32, 32)
