@@ -9,20 +9,16 @@ from skillquest.policies.quest import QuestConfig, QuestPolicy, quest_config
 from skillquest.serialization import config_from_dict
 
 
-def test_cached_and_uncached_sampling_agree():
-    policy = tiny_policy().eval()
+@pytest.mark.parametrize("preset", ["tiny", "paper"])
+def test_cached_and_uncached_sampling_agree(preset):
+    if preset == "paper":
+        policy = QuestPolicy(quest_config("paper", 4, {"obs_gt": (39,)}, num_tasks=45))
+    else:
+        policy = tiny_policy()
+    policy.eval()
     batch = batch_for(policy, b=5, with_actions=False)
     cached = policy.sample_tokens(batch, torch.Generator().manual_seed(3), use_cache=True)
     uncached = policy.sample_tokens(batch, torch.Generator().manual_seed(3), use_cache=False)
-    assert torch.equal(cached[0], uncached[0])
-    torch.testing.assert_close(cached[1], uncached[1], rtol=0, atol=1e-5)
-
-
-def test_paper_prior_cached_and_uncached_agree():
-    policy = QuestPolicy(quest_config("paper", 4, {"obs_gt": (39,)}, num_tasks=45)).eval()
-    batch = batch_for(policy, b=2, with_actions=False)
-    cached = policy.sample_tokens(batch, torch.Generator().manual_seed(0), use_cache=True)
-    uncached = policy.sample_tokens(batch, torch.Generator().manual_seed(0), use_cache=False)
     assert torch.equal(cached[0], uncached[0])
     torch.testing.assert_close(cached[1], uncached[1], rtol=0, atol=1e-5)
 

@@ -67,15 +67,26 @@ def attend(
     return dropout(scores.softmax(-1), p, True) @ v
 
 
-class SelfAttention(nn.Module):
+class _Attention(nn.Module):
+    """Heads, dropout and the output projection shared by self- and cross-attention."""
+
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
         if dim % heads:
             raise ValueError(f"attention width {dim} is not divisible by {heads} heads")
         self.heads = heads
         self.dropout = dropout
-        self.qkv = nn.Linear(dim, 3 * dim)
         self.out = nn.Linear(dim, dim)
+
+    def _output(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None, causal: bool) -> Tensor:
+        y = attend(q, k, v, mask, causal, self.dropout if self.training else 0.0)
+        return self.out(_merge_heads(y))
+
+
+class SelfAttention(_Attention):
+    def __init__(self, dim: int, heads: int, dropout: float) -> None:
+        super().__init__(dim, heads, dropout)
+        self.qkv = nn.Linear(dim, 3 * dim)
 
     def forward(
         self,
@@ -98,26 +109,19 @@ class SelfAttention(nn.Module):
             # New positions see all cached ones and the new ones up to themselves.
             q_pos = torch.arange(past, past + x.shape[1], device=x.device)
             mask = torch.arange(k.shape[-2], device=x.device)[None, :] <= q_pos[:, None]
-        y = attend(q, k, v, mask, is_causal, self.dropout if self.training else 0.0)
-        return self.out(_merge_heads(y))
+        return self._output(q, k, v, mask, is_causal)
 
 
-class CrossAttention(nn.Module):
+class CrossAttention(_Attention):
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
-        super().__init__()
-        if dim % heads:
-            raise ValueError(f"attention width {dim} is not divisible by {heads} heads")
-        self.heads = heads
-        self.dropout = dropout
+        super().__init__(dim, heads, dropout)
         self.q = nn.Linear(dim, dim)
         self.kv = nn.Linear(dim, 2 * dim)
-        self.out = nn.Linear(dim, dim)
 
     def forward(self, x: Tensor, memory: Tensor) -> Tensor:
         q = _split_heads(self.q(x), self.heads)
         k, v = (_split_heads(t, self.heads) for t in self.kv(memory).chunk(2, dim=-1))
-        y = attend(q, k, v, None, False, self.dropout if self.training else 0.0)
-        return self.out(_merge_heads(y))
+        return self._output(q, k, v, None, False)
 
 
 class FeedForward(nn.Module):
