@@ -130,6 +130,8 @@ def evaluate_metaworld(
             policy_s += t1 - t0
             env_s += t2 - t1
     elapsed = time.perf_counter() - began
+    for slot in slots:
+        mw.close(slot.env)
     info = eval_info(results, task_ids)
     info["overall"].update(
         eval_s=round(elapsed, 2),

@@ -140,6 +140,7 @@ def collect_task(task: str, config: CollectConfig, progress=None) -> str:
             successful_only=config.successful_only,
             complete=True,
         )
+    mw.close(env)
     os.replace(partial, out)
     return str(out)
 

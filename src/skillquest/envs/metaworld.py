@@ -132,7 +132,17 @@ def render_camera(env: Any, camera: str) -> np.ndarray:
     image = env._skillquest_renderers[camera].render("rgb_array")
     if camera == "corner2":  # it renders upside down
         image = image[::-1, ::-1]
+    elif camera == "corner4":  # upside down too; flipped, it equals the authors' images
+        image = image[::-1]
     return np.ascontiguousarray(image.transpose(2, 0, 1))
+
+
+def close(env: Any) -> None:
+    """Free the renderers before the interpreter exits (EGL complains when it frees them)."""
+    for renderer in getattr(env, "_skillquest_renderers", {}).values():
+        renderer.close()
+    env._skillquest_renderers = {}
+    env.close()
 
 
 def reset(env: Any, seed: int) -> np.ndarray:
