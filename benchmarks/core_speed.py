@@ -5,6 +5,7 @@
 - tokenizer_train_samples_per_s: stage-1 step (forward, backward, AdamW), B=256, A=4;
 - prior_train_samples_per_s: stage-2 step, B=256, context = task embedding + one 39-d
   state observation (two context tokens), target tokens from the frozen tokenizer;
+- finetune_train_samples_per_s: the few-shot step (prior NLL + 10 x decoder L1), B=256;
 - chunk_latency_ms_b1 / _b50: prior sampling (top-k, KV cache) + decoding all T=32 actions;
 - plan_latency_ms_b1 / _b50: the same, decoding only the T_a=8 executed actions, which is
   what select_action does.
@@ -80,9 +81,10 @@ def main() -> None:
     result["tokenizer_train_samples_per_s"] = round(
         b / train_step_seconds(policy, "tokenizer", b, args.steps), 1
     )
-    result["prior_train_samples_per_s"] = round(
-        b / train_step_seconds(policy, "prior", b, args.steps), 1
-    )
+    for stage in ("prior", "finetune"):
+        result[f"{stage}_train_samples_per_s"] = round(
+            b / train_step_seconds(policy, stage, b, args.steps), 1
+        )
     policy.eval()
     for size in (1, 50):
         batch = make_batch(size)

@@ -22,7 +22,9 @@ def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) ->
     p.add_argument("--data", required=True, help="folder of <task>.hdf5 files")
     p.add_argument("--tasks", required=True, help="ml45, ml45-test, mt50 or a,b,c")
     p.add_argument("--run", required=True, help="run folder to create (or resume)")
-    p.add_argument("--obs-keys", default="obs_gt", help="comma-separated observation keys")
+    p.add_argument(
+        "--obs-keys", default="obs_gt", help="comma-separated (finetune: the pretrained run's)"
+    )
     p.add_argument("--demos", type=int, default=None, help="demos per task (default: all)")
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=1e-4)

@@ -12,7 +12,7 @@ A run folder:
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -83,13 +83,16 @@ def train_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Qu
 
 def finetune_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> QuestPolicy:
     """Few-shot: the prior (and the decoder) of a pretrained run on a few demos of new tasks.
-    The observation statistics stay those of the pretraining data."""
+    Observation keys and statistics stay those of the pretrained policy."""
     if run.finetune_from is None:
         raise ValueError("finetune needs the pretrained run (finetune_from)")
     run_dir = Path(run_dir)
-    save_run_config(run, run_dir)
     policy = QuestPolicy.from_pretrained(Path(run.finetune_from) / "policy")
     c = policy.config
+    run = replace(
+        run, obs_keys=tuple(c.obs_shapes), preset=load_run_config(run.finetune_from).preset
+    )
+    save_run_config(run, run_dir)
     dataset = load_dataset(run, c.tokenizer.sequence_length, c.obs_history)
     policy.set_stage("finetune")
     Trainer(policy, dataset, run.prior, run_dir / "finetune").run(resume=resume)
