@@ -223,10 +223,16 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert "resume" in capsys.readouterr().err
     fewshot = tmp_path / "fewshot"
     args = ["finetune", "--from", str(run), *common, "--tasks", "button-press-topdown"]
-    assert main([*args, "--run", str(fewshot), "--demos", "1", "--finetune-epochs", "1"]) == 0
+    args += ["--run", str(fewshot), "--demos", "1", "--finetune-epochs", "1"]
+    assert main([*args, "--num-checkpoints", "2"]) == 0
     assert (fewshot / "finetune" / "metrics.jsonl").exists()
-    assert main(["eval", "--run", str(fewshot), "--episodes", "1", "--envs-per-task", "1"]) == 0
+    assert len(list((fewshot / "finetune" / "checkpoints").glob("step_*"))) == 2
+    evaluate = ["eval", "--run", str(fewshot), "--episodes", "1", "--envs-per-task", "1"]
+    assert main(evaluate) == 0
     assert "button-press-topdown" in capsys.readouterr().out
+    assert main([*evaluate, "--best-checkpoint"]) == 0
+    info = json.loads((fewshot / "eval" / "eval_info.json").read_text())
+    assert info["best_checkpoint"] in info["checkpoints"] and len(info["checkpoints"]) == 2
     assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
     bad = ["train", *common, "--tasks", "nope", "--run", str(tmp_path / "x")]
     assert main([*bad, "--tokenizer-steps", "1", "--prior-steps", "1"]) == 2

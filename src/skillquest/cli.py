@@ -31,6 +31,9 @@ def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) ->
     p.add_argument("--grad-clip", type=float, default=100.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=1000)
+    p.add_argument(
+        "--num-checkpoints", type=int, default=None, help="evenly spaced checkpoints, all kept"
+    )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
     for stage in stage_names:
         p.add_argument(f"--{stage}-steps", type=int, default=None)
@@ -49,6 +52,7 @@ def _train_config(args: argparse.Namespace, stage: str) -> TrainConfig:
         grad_clip=args.grad_clip,
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
+        num_checkpoints=args.num_checkpoints,
     )
 
 
@@ -90,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--seed", type=int, default=1)
     e.add_argument("--envs-per-task", type=int, default=10)
     e.add_argument("--videos", type=int, default=0, help="mp4s per task (camera policies)")
+    e.add_argument(
+        "--best-checkpoint",
+        action="store_true",
+        help="evaluate every checkpoint of the last stage and report the best",
+    )
 
     args = parser.parse_args(argv)
     # Imported here so that `skillquest --help` stays instant.
@@ -148,7 +157,10 @@ def main(argv: list[str] | None = None) -> int:
                 videos=args.videos,
             )
             tasks = tuple(task_set(args.tasks)) if args.tasks else None
-            infos = [pipeline.evaluate_run(r, config, tasks) for r in args.run]
+            evaluate = (
+                pipeline.evaluate_checkpoints if args.best_checkpoint else pipeline.evaluate_run
+            )
+            infos = [evaluate(r, config, tasks) for r in args.run]
             print(results_table(infos))
             print(
                 json.dumps(

@@ -20,7 +20,7 @@ import torch
 from skillquest.data.collect import CollectConfig, collect
 from skillquest.data.dataset import DemoDataset
 from skillquest.envs import metaworld as mw
-from skillquest.evaluate import EvalConfig, evaluate_metaworld
+from skillquest.evaluate import EvalConfig, evaluate_metaworld, write_report
 from skillquest.policies.quest import QuestPolicy, quest_config
 from skillquest.serialization import atomic_write_text, config_from_dict
 from skillquest.train import TrainConfig, Trainer
@@ -108,6 +108,35 @@ def evaluate_run(
     return evaluate_metaworld(
         policy, tasks or run.tasks, task_ids(), config, Path(run_dir) / "eval"
     )
+
+
+def evaluate_checkpoints(
+    run_dir: str | Path, config: EvalConfig, tasks: tuple[str, ...] | None = None
+) -> dict:
+    """Evaluate every checkpoint of a run's last stage; eval_info of the best one, with
+    each checkpoint's mean success under `checkpoints` (the paper's few-shot reporting:
+    the best of 10 evenly spaced checkpoints)."""
+    run_dir = Path(run_dir)
+    run = load_run_config(run_dir)
+    stage = "finetune" if run.finetune_from else "prior"
+    found = sorted((run_dir / stage / "checkpoints").glob("step_*"))
+    if not found:
+        raise FileNotFoundError(f"no checkpoints in {run_dir / stage / 'checkpoints'}")
+    infos = {}
+    for checkpoint in found:
+        policy = QuestPolicy.from_pretrained(checkpoint)
+        out = run_dir / "eval" / "checkpoints" / checkpoint.name
+        infos[checkpoint.name] = evaluate_metaworld(
+            policy, tasks or run.tasks, task_ids(), config, out
+        )
+    best = max(infos, key=lambda k: infos[k]["overall"]["mean_task_pc_success"])
+    info = {
+        **infos[best],
+        "best_checkpoint": best,
+        "checkpoints": {k: v["overall"]["mean_task_pc_success"] for k, v in infos.items()},
+    }
+    write_report(info, run_dir / "eval")
+    return info
 
 
 # The demo: easy-to-learn tasks, state observations, the small preset, 2 CPU cores.

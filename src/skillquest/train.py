@@ -47,6 +47,9 @@ class TrainConfig:
     log_every: int = 50
     checkpoint_every: int = 1_000
     keep_checkpoints: int = 2
+    # Instead: this many evenly spaced checkpoints, all kept (the paper's few-shot reporting
+    # takes the best of 10).
+    num_checkpoints: int | None = None
 
 
 def batch_indices(num_samples: int, batch_size: int, seed: int, step: int) -> torch.Tensor:
@@ -80,6 +83,11 @@ class Trainer:
         if config.epochs is not None:
             per_epoch = math.ceil(len(dataset) / config.batch_size)
             config = replace(config, steps=config.epochs * per_epoch)
+        if config.num_checkpoints is not None:
+            every = math.ceil(config.steps / config.num_checkpoints)
+            config = replace(
+                config, checkpoint_every=every, keep_checkpoints=config.num_checkpoints
+            )
         self.policy, self.dataset, self.config = policy, dataset, config
         self.dir = Path(stage_dir)
         named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
