@@ -81,13 +81,25 @@ def _file_matches(path: Path, config: CollectConfig, task: str) -> bool:
     try:
         with h5py.File(path, "r") as f:
             a = f["data"].attrs
-            return bool(a.get("complete")) and (
+            saved = (
                 a["task"],
                 int(a["num_demos"]),
                 float(a["noise"]),
                 int(a["seed"]),
                 tuple(a["obs_keys"]),
-            ) == (task, config.num_demos, config.noise, config.seed, tuple(config.obs_keys))
+                int(a["image_size"]),
+                bool(a["successful_only"]),
+            )
+            wanted = (
+                task,
+                config.num_demos,
+                config.noise,
+                config.seed,
+                tuple(config.obs_keys),
+                config.image_size,
+                config.successful_only,
+            )
+            return bool(a.get("complete")) and saved == wanted
     except (OSError, KeyError):
         return False
 
@@ -137,6 +149,7 @@ def collect_task(task: str, config: CollectConfig, progress=None) -> str:
             num_demos=config.num_demos,
             attempts=attempt,
             obs_keys=list(config.obs_keys),
+            image_size=config.image_size,
             successful_only=config.successful_only,
             complete=True,
         )

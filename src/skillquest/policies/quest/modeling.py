@@ -123,7 +123,6 @@ class QuestPolicy(Policy):
             )
             return out.loss, out.metrics
 
-        self.tokenizer.check_actions(actions)
         tokens = self.target_tokens(actions)
         obs_emb = self.encode_obs(batch)
         logits = self.prior(self.context(obs_emb, batch), tokens)
