@@ -33,7 +33,7 @@ def test_collect_and_read_camera_images(tmp_path):
 
 
 def test_eval_of_a_camera_policy_writes_videos(tmp_path):
-    pytest.importorskip("imageio")
+    pytest.importorskip("imageio_ffmpeg")  # the `video` extra
     from conftest import TINY_PRIOR, TINY_TOKENIZER
 
     from skillquest.evaluate import EvalConfig, evaluate_metaworld

@@ -149,8 +149,9 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
     """(3, H, W) uint8 frames → mp4 (needs the `video` extra: imageio with ffmpeg)."""
     try:
         import imageio.v2 as imageio
+        import imageio_ffmpeg  # noqa: F401 - the mp4 writer imageio needs
     except ImportError as e:
-        raise ImportError("videos need imageio: pip install 'skillquest[video]'") from e
+        raise ImportError("mp4 videos need imageio-ffmpeg: pip install 'skillquest[video]'") from e
     path.parent.mkdir(parents=True, exist_ok=True)
     imageio.mimwrite(path, [f.transpose(1, 2, 0) for f in frames], fps=fps)
 
