@@ -237,3 +237,13 @@ def test_top_k_sampling_follows_the_softmax_of_the_top_k():
     observed = torch.stack([(drawn == i).float().mean() for i in top.indices])
     torch.testing.assert_close(observed, expected, rtol=0, atol=0.01)
     assert set(drawn.unique().tolist()) <= set(top.indices.tolist())
+
+
+def test_bfloat16_inference():
+    policy = tiny_policy().eval()
+    batch = batch_for(policy, b=3, with_actions=False)
+    reference = policy.predict_action_chunk(batch, torch.Generator().manual_seed(0))
+    policy.to(torch.bfloat16)
+    actions = policy.predict_action_chunk(batch, torch.Generator().manual_seed(0))
+    assert actions.dtype == torch.bfloat16 and actions.shape == reference.shape
+    assert torch.isfinite(actions.float()).all()
