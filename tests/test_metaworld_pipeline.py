@@ -214,16 +214,16 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     data, _ = demos
     run = tmp_path / "run"
     common = ["--data", str(data), "--batch-size", "8", "--checkpoint-every", "2"]
-    train = ["train", *common, "--tasks", "reach", "--run", str(run), "--tokenizer-steps", "2"]
-    assert main([*train, "--prior-steps", "2"]) == 0
+    train = ["train", *common, "--tasks", "reach", "--run", str(run), "--steps"]
+    assert main([*train, "tokenizer=2,prior=2"]) == 0
     assert (run / "policy" / "model.safetensors").exists()
     assert json.loads((run / "config.json").read_text())["tasks"] == ["reach"]
     # Run again without --resume: refused, with a message saying how to continue.
-    assert main([*train, "--prior-steps", "2"]) == 2
+    assert main([*train, "2"]) == 2
     assert "resume" in capsys.readouterr().err
     fewshot = tmp_path / "fewshot"
     args = ["finetune", "--from", str(run), *common, "--tasks", "button-press-topdown"]
-    args += ["--run", str(fewshot), "--demos", "1", "--finetune-epochs", "1"]
+    args += ["--run", str(fewshot), "--demos", "1", "--epochs", "1"]
     assert main([*args, "--num-checkpoints", "2"]) == 0
     assert (fewshot / "finetune" / "metrics.jsonl").exists()
     assert len(list((fewshot / "finetune" / "checkpoints").glob("step_*"))) == 2
@@ -235,5 +235,22 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert info["best_checkpoint"] in info["checkpoints"] and len(info["checkpoints"]) == 2
     assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
     bad = ["train", *common, "--tasks", "nope", "--run", str(tmp_path / "x")]
-    assert main([*bad, "--tokenizer-steps", "1", "--prior-steps", "1"]) == 2
+    assert main([*bad, "--steps", "1"]) == 2
     assert "unknown MetaWorld task" in capsys.readouterr().err
+    other = ["train", *common, "--tasks", "reach", "--run", str(tmp_path / "y")]
+    assert main([*other, "--steps", "tokenizer=1"]) == 2
+    assert "'prior': give its length" in capsys.readouterr().err
+    assert main([*other, "--steps", "decoder=1,prior=1"]) == 2
+    assert "unknown stage 'decoder'" in capsys.readouterr().err
+
+
+def test_cli_trains_and_evaluates_a_baseline_without_special_cases(demos, tmp_path, capsys):
+    from skillquest.cli import main
+
+    data, _ = demos
+    run = tmp_path / "resnet_t"
+    train = ["train", "--policy", "resnet_t", "--data", str(data), "--tasks", "reach"]
+    assert main([*train, "--run", str(run), "--steps", "3", "--batch-size", "8"]) == 0
+    assert (run / "train" / "metrics.jsonl").exists()
+    assert main(["eval", "--run", str(run), "--episodes", "1", "--envs-per-task", "1"]) == 0
+    assert "| reach |" in capsys.readouterr().out

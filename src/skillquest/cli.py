@@ -15,10 +15,11 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from skillquest.policies import POLICIES
 from skillquest.train import TrainConfig
 
 
-def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) -> None:
+def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="folder of <task>.hdf5 files")
     p.add_argument("--tasks", required=True, help="ml45, ml45-test, mt50 or a,b,c")
     p.add_argument("--run", required=True, help="run folder to create (or resume)")
@@ -26,6 +27,9 @@ def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) ->
         "--obs-keys", default="obs_gt", help="comma-separated (finetune: the pretrained run's)"
     )
     p.add_argument("--demos", type=int, default=None, help="demos per task (default: all)")
+    length = "N for every stage, or STAGE=N,STAGE=N (QueST: tokenizer, prior)"
+    p.add_argument("--steps", default=None, help=f"optimizer steps: {length}")
+    p.add_argument("--epochs", default=None, help=f"passes over the data: {length}")
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--grad-clip", type=float, default=100.0)
@@ -35,25 +39,39 @@ def _add_train_args(p: argparse.ArgumentParser, stage_names: tuple[str, ...]) ->
         "--num-checkpoints", type=int, default=None, help="evenly spaced checkpoints, all kept"
     )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
-    for stage in stage_names:
-        p.add_argument(f"--{stage}-steps", type=int, default=None)
-        p.add_argument(f"--{stage}-epochs", type=int, default=None)
 
 
-def _train_config(args: argparse.Namespace, stage: str) -> TrainConfig:
-    steps, epochs = getattr(args, f"{stage}_steps"), getattr(args, f"{stage}_epochs")
-    if (steps is None) == (epochs is None):
-        raise ValueError(f"give one of --{stage}-steps or --{stage}-epochs")
-    return TrainConfig(
-        steps=steps or 0,
-        epochs=epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        grad_clip=args.grad_clip,
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
-        num_checkpoints=args.num_checkpoints,
-    )
+def _lengths(spec: str | None, stages: tuple[str, ...]) -> dict[str, int]:
+    if spec is None:
+        return {}
+    if "=" not in spec:
+        return dict.fromkeys(stages, int(spec))
+    lengths = {}
+    for part in spec.split(","):
+        stage, _, n = part.partition("=")
+        if stage not in stages:
+            raise ValueError(f"unknown stage {stage!r}; this policy's stages: {stages}")
+        lengths[stage] = int(n)
+    return lengths
+
+
+def _stage_configs(args: argparse.Namespace, stages: tuple[str, ...]) -> dict[str, TrainConfig]:
+    steps, epochs = _lengths(args.steps, stages), _lengths(args.epochs, stages)
+    configs = {}
+    for stage in stages:
+        if (stage in steps) == (stage in epochs):
+            raise ValueError(f"stage {stage!r}: give its length with --steps or with --epochs")
+        configs[stage] = TrainConfig(
+            steps=steps.get(stage, 0),
+            epochs=epochs.get(stage),
+            batch_size=args.batch_size,
+            lr=args.lr,
+            grad_clip=args.grad_clip,
+            seed=args.seed,
+            checkpoint_every=args.checkpoint_every,
+            num_checkpoints=args.num_checkpoints,
+        )
+    return configs
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,13 +97,14 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--all-episodes", action="store_true", help="keep failed episodes too")
     c.add_argument("--workers", type=int, default=2)
 
-    t = sub.add_parser("train", help="QueST stage 1 (tokenizer) then stage 2 (prior)")
-    _add_train_args(t, ("tokenizer", "prior"))
+    t = sub.add_parser("train", help="train a policy, every stage in order")
+    _add_train_args(t)
+    t.add_argument("--policy", default="quest", choices=sorted(POLICIES))
     t.add_argument("--preset", default="small", choices=["small", "paper"])
 
     f = sub.add_parser("finetune", help="few-shot fine-tuning of a trained run")
     f.add_argument("--from", dest="from_run", required=True, help="the pretrained run folder")
-    _add_train_args(f, ("finetune",))
+    _add_train_args(f)
 
     e = sub.add_parser("eval", help="evaluate trained runs on MetaWorld")
     e.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
@@ -134,20 +153,13 @@ def main(argv: list[str] | None = None) -> int:
                 num_demos=args.demos,
             )
             if args.command == "train":
-                run = replace(
-                    run,
-                    preset=args.preset,
-                    tokenizer=_train_config(args, "tokenizer"),
-                    prior=_train_config(args, "prior"),
-                )
-                pipeline.train_quest(run, args.run, args.resume)
+                stages = _stage_configs(args, POLICIES[args.policy][0].training_stages)
+                run = replace(run, policy=args.policy, preset=args.preset, stages=stages)
+                pipeline.train(run, args.run, args.resume)
             else:
-                run = replace(
-                    run,
-                    finetune_from=args.from_run,
-                    prior=_train_config(args, "finetune"),
-                )
-                pipeline.finetune_quest(run, args.run, args.resume)
+                stages = _stage_configs(args, ("finetune",))
+                run = replace(run, finetune_from=args.from_run, stages=stages)
+                pipeline.finetune(run, args.run, args.resume)
             print(f"policy saved to {Path(args.run) / 'policy'}")
         elif args.command == "eval":
             config = EvalConfig(

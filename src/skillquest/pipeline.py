@@ -1,10 +1,10 @@
-"""The recipes behind the CLI: train QueST (tokenizer, then prior), fine-tune it few-shot,
-evaluate a run, and the demo that chains collect → train → eval.
+"""The recipes behind the CLI: train a policy (every training stage in order), fine-tune it
+few-shot, evaluate a run, and the demo that chains collect → train → eval.
 
 A run folder:
 
-    runs/<name>/config.json              RunConfig: data, tasks, preset, steps
-    runs/<name>/tokenizer/, prior/       each stage's checkpoints and metrics.jsonl
+    runs/<name>/config.json              RunConfig: policy, data, tasks, preset, stages
+    runs/<name>/<stage>/                 each stage's checkpoints and metrics.jsonl
     runs/<name>/policy/                  the trained policy (config.json + model.safetensors)
     runs/<name>/eval/                    eval_info.json, results.md
 """
@@ -21,7 +21,7 @@ from skillquest.data.collect import CollectConfig, collect
 from skillquest.data.dataset import DemoDataset
 from skillquest.envs import metaworld as mw
 from skillquest.evaluate import EvalConfig, evaluate_metaworld, write_report
-from skillquest.policies.quest import QuestPolicy, quest_config
+from skillquest.policies import Policy, load_policy, make_policy
 from skillquest.serialization import atomic_write_text, config_from_dict
 from skillquest.train import TrainConfig, Trainer
 
@@ -30,12 +30,12 @@ from skillquest.train import TrainConfig, Trainer
 class RunConfig:
     data_dir: str
     tasks: tuple[str, ...]
+    policy: str = "quest"
     obs_keys: tuple[str, ...] = ("obs_gt",)
     preset: str = "small"
     image_size: int = 128  # of <camera>_rgb observations
     num_demos: int | None = None  # per task; None: all
-    tokenizer: TrainConfig = field(default_factory=lambda: TrainConfig(steps=2000))
-    prior: TrainConfig = field(default_factory=lambda: TrainConfig(steps=4000))
+    stages: dict[str, TrainConfig] = field(default_factory=dict)  # per training stage
     finetune_from: str | None = None  # a run whose policy this one fine-tunes
 
 
@@ -44,9 +44,16 @@ def task_ids() -> dict[str, int]:
     return {t: i for i, t in enumerate(mw.all_tasks())}
 
 
-def load_dataset(run: RunConfig, sequence_length: int, obs_history: int) -> DemoDataset:
+def load_dataset(run: RunConfig, policy: Policy) -> DemoDataset:
     files = [Path(run.data_dir) / f"{t}.hdf5" for t in run.tasks]
-    return DemoDataset(files, run.obs_keys, task_ids(), sequence_length, obs_history, run.num_demos)
+    return DemoDataset(
+        files,
+        run.obs_keys,
+        task_ids(),
+        policy.sequence_length,
+        policy.config.obs_history,
+        run.num_demos,
+    )
 
 
 def save_run_config(run: RunConfig, run_dir: Path) -> None:
@@ -61,41 +68,53 @@ def load_run_config(run_dir: str | Path) -> RunConfig:
     return config_from_dict(RunConfig, json.loads(path.read_text()))
 
 
-def train_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> QuestPolicy:
-    """Stage 1 (tokenizer) then stage 2 (prior, tokenizer frozen); saves runs/<name>/policy."""
+def _run_stage(
+    policy: Policy, stage: str, run: RunConfig, dataset: DemoDataset, run_dir: Path, resume: bool
+) -> None:
+    if stage not in run.stages:
+        raise ValueError(
+            f"no training settings for stage {stage!r} of {run.policy} "
+            f"(given: {sorted(run.stages)})"
+        )
+    policy.set_stage(stage)
+    Trainer(policy, dataset, run.stages[stage], run_dir / stage).run(resume=resume)
+
+
+def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
+    """Every training stage of the policy in order (QueST: tokenizer, then prior with the
+    tokenizer frozen); saves runs/<name>/policy."""
     run_dir = Path(run_dir)
+    shapes = {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys}
+    policy = make_policy(run.policy, run.preset, mw.ACTION_DIM, shapes, num_tasks=len(task_ids()))
     save_run_config(run, run_dir)
-    config = quest_config(
-        run.preset,
-        mw.ACTION_DIM,
-        {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys},
-        num_tasks=len(task_ids()),
-    )
-    dataset = load_dataset(run, config.tokenizer.sequence_length, config.obs_history)
-    policy = QuestPolicy(config)
+    dataset = load_dataset(run, policy)
     policy.obs_encoder.set_stats(dataset.obs_stats())
-    for stage, train_config in (("tokenizer", run.tokenizer), ("prior", run.prior)):
-        policy.set_stage(stage)
-        Trainer(policy, dataset, train_config, run_dir / stage).run(resume=resume)
+    for stage in policy.training_stages:
+        _run_stage(policy, stage, run, dataset, run_dir, resume)
     policy.save_pretrained(run_dir / "policy")
     return policy
 
 
-def finetune_quest(run: RunConfig, run_dir: str | Path, resume: bool = False) -> QuestPolicy:
-    """Few-shot: the prior (and the decoder) of a pretrained run on a few demos of new tasks.
-    Observation keys and statistics stay those of the pretrained policy."""
+def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
+    """Few-shot: the policy of a pretrained run on a few demos of new tasks (QueST: the prior
+    and the decoder). Observation keys and statistics stay those of the pretrained policy."""
     if run.finetune_from is None:
         raise ValueError("finetune needs the pretrained run (finetune_from)")
     run_dir = Path(run_dir)
-    policy = QuestPolicy.from_pretrained(Path(run.finetune_from) / "policy")
-    c = policy.config
+    policy = load_policy(Path(run.finetune_from) / "policy")
+    pretrained = load_run_config(run.finetune_from)
+    if len(run.stages) != 1:
+        raise ValueError(f"finetune takes one stage's training settings, got {sorted(run.stages)}")
     run = replace(
-        run, obs_keys=tuple(c.obs_shapes), preset=load_run_config(run.finetune_from).preset
+        run,
+        policy=pretrained.policy,
+        preset=pretrained.preset,
+        obs_keys=tuple(policy.config.obs_shapes),
+        stages={policy.finetune_stage: next(iter(run.stages.values()))},
     )
     save_run_config(run, run_dir)
-    dataset = load_dataset(run, c.tokenizer.sequence_length, c.obs_history)
-    policy.set_stage("finetune")
-    Trainer(policy, dataset, run.prior, run_dir / "finetune").run(resume=resume)
+    dataset = load_dataset(run, policy)
+    _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)
     policy.save_pretrained(run_dir / "policy")
     return policy
 
@@ -104,7 +123,7 @@ def evaluate_run(
     run_dir: str | Path, config: EvalConfig, tasks: tuple[str, ...] | None = None
 ) -> dict:
     run = load_run_config(run_dir)
-    policy = QuestPolicy.from_pretrained(Path(run_dir) / "policy")
+    policy = load_policy(Path(run_dir) / "policy")
     return evaluate_metaworld(
         policy, tasks or run.tasks, task_ids(), config, Path(run_dir) / "eval"
     )
@@ -118,16 +137,15 @@ def evaluate_checkpoints(
     the best of 10 evenly spaced checkpoints)."""
     run_dir = Path(run_dir)
     run = load_run_config(run_dir)
-    stage = "finetune" if run.finetune_from else "prior"
+    stage = list(run.stages)[-1]
     found = sorted((run_dir / stage / "checkpoints").glob("step_*"))
     if not found:
         raise FileNotFoundError(f"no checkpoints in {run_dir / stage / 'checkpoints'}")
     infos = {}
     for checkpoint in found:
-        policy = QuestPolicy.from_pretrained(checkpoint)
         out = run_dir / "eval" / "checkpoints" / checkpoint.name
         infos[checkpoint.name] = evaluate_metaworld(
-            policy, tasks or run.tasks, task_ids(), config, out
+            load_policy(checkpoint), tasks or run.tasks, task_ids(), config, out
         )
     best = max(infos, key=lambda k: infos[k]["overall"]["mean_task_pc_success"])
     info = {
@@ -176,8 +194,10 @@ def demo(
         data_dir=str(data_dir),
         tasks=tasks,
         preset="small",
-        tokenizer=TrainConfig(steps=tokenizer_steps, **DEMO_TRAINING),
-        prior=TrainConfig(steps=prior_steps, **DEMO_TRAINING),
+        stages={
+            "tokenizer": TrainConfig(steps=tokenizer_steps, **DEMO_TRAINING),
+            "prior": TrainConfig(steps=prior_steps, **DEMO_TRAINING),
+        },
     )
-    train_quest(run, out, resume=True)
+    train(run, out, resume=True)
     return evaluate_run(out, EvalConfig(episodes=episodes))

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -40,12 +40,29 @@ def first_tensor(batch: Batch) -> Tensor:
 
 class Policy(PretrainedMixin, nn.Module, ABC):
     """Base class: subclasses implement `forward`, `predict_action_chunk` and say how many
-    actions of each chunk are executed (`execution_horizon`)."""
+    actions of each chunk are executed (`execution_horizon`) and how many future actions
+    (`sequence_length`) and past observations (`config.obs_history`) a sample holds.
+
+    Training runs `training_stages` in order, each after `set_stage(stage)`; few-shot
+    fine-tuning runs `finetune_stage`. A single-stage policy keeps the defaults."""
+
+    training_stages: ClassVar[tuple[str, ...]] = ("train",)
+    finetune_stage: ClassVar[str] = "train"
+    config: Any  # a dataclass with obs_shapes and obs_history
 
     def __init__(self) -> None:
         super().__init__()
         self._queue: Tensor | None = None  # (B, T_a, A): the actions planned per row
         self._next: Tensor | None = None  # (B,): index of each row's next queued action
+
+    @property
+    def sequence_length(self) -> int:
+        """Future actions per training sample (the dataset's T)."""
+        return 1
+
+    def set_stage(self, stage: str) -> None:
+        if stage not in (*self.training_stages, self.finetune_stage):
+            raise ValueError(f"{type(self).__name__} has no stage {stage!r}")
 
     @property
     @abstractmethod

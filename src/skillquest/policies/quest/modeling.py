@@ -30,6 +30,8 @@ def eval_mode(module: nn.Module) -> Iterator[None]:
 
 class QuestPolicy(Policy):
     config_class = QuestConfig
+    training_stages = ("tokenizer", "prior")
+    finetune_stage = "finetune"
 
     def __init__(self, config: QuestConfig) -> None:
         super().__init__()
@@ -60,8 +62,12 @@ class QuestPolicy(Policy):
     def execution_horizon(self) -> int:
         return self.config.execution_horizon
 
+    @property
+    def sequence_length(self) -> int:
+        return self.config.tokenizer.sequence_length
+
     # ---- stages --------------------------------------------------------------------------
-    def set_stage(self, stage: Stage) -> None:
+    def set_stage(self, stage: Stage) -> None:  # type: ignore[override]
         """Choose what `forward` trains and freeze everything else.
 
         tokenizer: the autoencoder (and observation encoders when the decoder uses them);
