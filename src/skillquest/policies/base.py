@@ -49,6 +49,7 @@ class Policy(PretrainedMixin, nn.Module, ABC):
     training_stages: ClassVar[tuple[str, ...]] = ("train",)
     finetune_stage: ClassVar[str] = "train"
     config: Any  # a dataclass with obs_shapes and obs_history
+    obs_encoder: nn.Module  # skillquest.nn.ObservationEncoder
 
     def __init__(self) -> None:
         super().__init__()
@@ -59,6 +60,16 @@ class Policy(PretrainedMixin, nn.Module, ABC):
     def sequence_length(self) -> int:
         """Future actions per training sample (the dataset's T)."""
         return 1
+
+    def encode_obs(self, batch: Batch) -> Tensor:
+        """(B, h, D) embeddings of the batch's observations by the policy's `obs_encoder`."""
+        emb = self.obs_encoder(batch["obs"])
+        if emb.shape[1] != self.config.obs_history:
+            raise ValueError(
+                f"observations must hold obs_history={self.config.obs_history} steps, "
+                f"got {emb.shape[1]}"
+            )
+        return emb
 
     def set_stage(self, stage: str) -> None:
         if stage not in (*self.training_stages, self.finetune_stage):

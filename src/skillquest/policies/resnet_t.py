@@ -138,12 +138,7 @@ class ResNetTPolicy(Policy):
 
     def features(self, batch: Batch) -> Tensor:
         """Trunk output at the current (last) step, (B, dim)."""
-        obs = self.obs_encoder(batch["obs"])
-        if obs.shape[1] != self.config.obs_history:
-            raise ValueError(
-                f"observations must hold obs_history={self.config.obs_history} steps, "
-                f"got {obs.shape[1]}"
-            )
+        obs = self.encode_obs(batch)
         tokens = torch.cat([self.task_encoder(batch)[:, None], obs + self.positions], dim=1)
         return self.trunk(tokens)[:, -1]
 

@@ -94,17 +94,6 @@ class QuestPolicy(Policy):
                 self.decoder_obs_proj.requires_grad_(True)
 
     # ---- pieces --------------------------------------------------------------------------
-    def encode_obs(self, batch: Batch) -> Tensor:
-        """(B, h, prior_dim) observation embeddings."""
-        obs = batch["obs"]
-        emb = self.obs_encoder(obs)
-        if emb.shape[1] != self.config.obs_history:
-            raise ValueError(
-                f"observations must hold obs_history={self.config.obs_history} steps, "
-                f"got {emb.shape[1]}"
-            )
-        return emb
-
     def context(self, obs_emb: Tensor, batch: Batch) -> Tensor:
         """The prior's prefix: [task embedding, observation embeddings], (B, 1 + h, D)."""
         return torch.cat([self.task_encoder(batch)[:, None], obs_emb], dim=1)
