@@ -244,12 +244,13 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert "unknown stage 'decoder'" in capsys.readouterr().err
 
 
-def test_cli_trains_and_evaluates_a_baseline_without_special_cases(demos, tmp_path, capsys):
+@pytest.mark.parametrize("policy", ["resnet_t", "act"])
+def test_cli_trains_and_evaluates_a_baseline_without_special_cases(policy, demos, tmp_path, capsys):
     from skillquest.cli import main
 
     data, _ = demos
-    run = tmp_path / "resnet_t"
-    train = ["train", "--policy", "resnet_t", "--data", str(data), "--tasks", "reach"]
+    run = tmp_path / policy
+    train = ["train", "--policy", policy, "--data", str(data), "--tasks", "reach"]
     assert main([*train, "--run", str(run), "--steps", "3", "--batch-size", "8"]) == 0
     assert (run / "train" / "metrics.jsonl").exists()
     assert main(["eval", "--run", str(run), "--episodes", "1", "--envs-per-task", "1"]) == 0
