@@ -132,7 +132,7 @@ def small_policy(dataset: DemoDataset) -> QuestPolicy:
         **TINY_PRIOR,
     )
     policy = QuestPolicy(config)
-    policy.obs_encoder.set_stats(dataset.obs_stats())
+    policy.set_obs_stats(dataset.obs_stats())
     return policy
 
 
@@ -244,7 +244,7 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert "unknown stage 'decoder'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("policy", ["resnet_t", "act"])
+@pytest.mark.parametrize("policy", ["resnet_t", "act", "diffusion"])
 def test_cli_trains_and_evaluates_a_baseline_without_special_cases(policy, demos, tmp_path, capsys):
     from skillquest.cli import main
 

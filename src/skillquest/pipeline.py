@@ -88,7 +88,7 @@ def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
     policy = make_policy(run.policy, run.preset, mw.ACTION_DIM, shapes, num_tasks=len(task_ids()))
     save_run_config(run, run_dir)
     dataset = load_dataset(run, policy)
-    policy.obs_encoder.set_stats(dataset.obs_stats())
+    policy.set_obs_stats(dataset.obs_stats())
     for stage in policy.training_stages:
         _run_stage(policy, stage, run, dataset, run_dir, resume)
     policy.save_pretrained(run_dir / "policy")

@@ -155,6 +155,7 @@ class Trainer:
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
+        self.policy.after_optimizer_step()
         return {**metrics, "grad_norm": grad_norm.item(), "lr": self.scheduler.get_last_lr()[0]}
 
     def run(self, resume: bool = False) -> Policy:

@@ -13,6 +13,7 @@ from typing import Any
 
 from skillquest.policies.act import ACTPolicy, act_config
 from skillquest.policies.base import Policy
+from skillquest.policies.diffusion import DiffusionPolicy, diffusion_config
 from skillquest.policies.quest import QuestPolicy, quest_config
 from skillquest.policies.resnet_t import ResNetTPolicy, resnet_t_config
 from skillquest.serialization import CONFIG_NAME
@@ -20,6 +21,7 @@ from skillquest.serialization import CONFIG_NAME
 # name -> (class, config builder: (preset, action_dim, obs_shapes, **fields) -> config)
 POLICIES: dict[str, tuple[type[Policy], Callable[..., Any]]] = {
     "act": (ACTPolicy, act_config),
+    "diffusion": (DiffusionPolicy, diffusion_config),
     "quest": (QuestPolicy, quest_config),
     "resnet_t": (ResNetTPolicy, resnet_t_config),
 }

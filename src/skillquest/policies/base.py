@@ -61,15 +61,23 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         """Future actions per training sample (the dataset's T)."""
         return 1
 
-    def encode_obs(self, batch: Batch) -> Tensor:
-        """(B, h, D) embeddings of the batch's observations by the policy's `obs_encoder`."""
-        emb = self.obs_encoder(batch["obs"])
+    def encode_obs(self, batch: Batch, encoder: nn.Module | None = None) -> Tensor:
+        """(B, h, D) embeddings of the batch's observations by the policy's `obs_encoder`
+        (or `encoder`)."""
+        emb = (encoder or self.obs_encoder)(batch["obs"])
         if emb.shape[1] != self.config.obs_history:
             raise ValueError(
                 f"observations must hold obs_history={self.config.obs_history} steps, "
                 f"got {emb.shape[1]}"
             )
         return emb
+
+    def set_obs_stats(self, stats: dict) -> None:
+        """Normalization statistics of the low-dimensional observations, from the data."""
+        self.obs_encoder.set_stats(stats)
+
+    def after_optimizer_step(self) -> None:
+        """Called by the trainer after every optimizer step (e.g. to update an EMA)."""
 
     def set_stage(self, stage: str) -> None:
         if stage not in (*self.training_stages, self.finetune_stage):
