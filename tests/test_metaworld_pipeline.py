@@ -244,7 +244,7 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert "unknown stage 'decoder'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("policy", ["resnet_t", "act", "diffusion"])
+@pytest.mark.parametrize("policy", ["resnet_t", "act", "diffusion", "vqbet"])
 def test_cli_trains_and_evaluates_a_baseline_without_special_cases(policy, demos, tmp_path, capsys):
     from skillquest.cli import main
 
@@ -252,6 +252,7 @@ def test_cli_trains_and_evaluates_a_baseline_without_special_cases(policy, demos
     run = tmp_path / policy
     train = ["train", "--policy", policy, "--data", str(data), "--tasks", "reach"]
     assert main([*train, "--run", str(run), "--steps", "3", "--batch-size", "8"]) == 0
-    assert (run / "train" / "metrics.jsonl").exists()
+    stages = {"vqbet": ("vq", "gpt")}.get(policy, ("train",))
+    assert all((run / stage / "metrics.jsonl").exists() for stage in stages)
     assert main(["eval", "--run", str(run), "--episodes", "1", "--envs-per-task", "1"]) == 0
     assert "| reach |" in capsys.readouterr().out

@@ -16,6 +16,7 @@ from skillquest.policies.base import Policy
 from skillquest.policies.diffusion import DiffusionPolicy, diffusion_config
 from skillquest.policies.quest import QuestPolicy, quest_config
 from skillquest.policies.resnet_t import ResNetTPolicy, resnet_t_config
+from skillquest.policies.vqbet import VQBeTPolicy, vqbet_config
 from skillquest.serialization import CONFIG_NAME
 
 # name -> (class, config builder: (preset, action_dim, obs_shapes, **fields) -> config)
@@ -24,6 +25,7 @@ POLICIES: dict[str, tuple[type[Policy], Callable[..., Any]]] = {
     "diffusion": (DiffusionPolicy, diffusion_config),
     "quest": (QuestPolicy, quest_config),
     "resnet_t": (ResNetTPolicy, resnet_t_config),
+    "vqbet": (VQBeTPolicy, vqbet_config),
 }
 
 

@@ -12,7 +12,8 @@ The batch is a dict of tensors: `obs` (a dict per key, (B, h, ...)), `actions` (
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any, ClassVar
 
 import torch
@@ -21,6 +22,17 @@ from torch import Tensor, nn
 from skillquest.serialization import PretrainedMixin
 
 Batch = Mapping[str, Any]
+
+
+@contextmanager
+def eval_mode(module: nn.Module) -> Iterator[None]:
+    """Run `module` without dropout noise or codebook updates, then restore its mode."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)
 
 
 def select_rows(batch: Batch, rows: Tensor) -> dict[str, Any]:

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from skillquest.nn import ObservationEncoder, TaskEncoder, Transformer, sinusoidal_positions
+from skillquest.nn.sampling import sample_categorical
 from skillquest.policies.base import Batch, Policy
 from skillquest.serialization import config_from_dict
 
@@ -109,9 +110,7 @@ class GMMHead(nn.Module):
         rows = torch.arange(h.shape[0], device=h.device)
         if greedy:
             return means[rows, logits.argmax(-1)]
-        cdf = logits.float().softmax(-1).cumsum(-1)
-        u = torch.rand(cdf.shape[0], 1, generator=generator, device=h.device) * cdf[:, -1:]
-        mode = (cdf <= u).sum(-1).clamp_max(self.modes - 1)
+        mode = sample_categorical(logits, generator)
         noise = torch.randn(means.shape[0], self.action_dim, generator=generator, device=h.device)
         return means[rows, mode] + stds[rows, mode] * noise.to(means.dtype)
 

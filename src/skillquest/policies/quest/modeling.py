@@ -3,29 +3,15 @@ execution, behind the interface every policy here shares."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from skillquest.nn import ObservationEncoder, TaskEncoder
-from skillquest.policies.base import Batch, Policy
+from skillquest.policies.base import Batch, Policy, eval_mode
 from skillquest.policies.quest.config import STAGES, QuestConfig, Stage
 from skillquest.policies.quest.prior import SkillPrior
 from skillquest.tokenizer import SkillTokenizer
-
-
-@contextmanager
-def eval_mode(module: nn.Module) -> Iterator[None]:
-    """Run `module` without dropout noise, then restore its mode."""
-    was_training = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was_training)
 
 
 class QuestPolicy(Policy):

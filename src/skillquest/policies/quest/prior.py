@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from skillquest.nn import Transformer, sinusoidal_positions
 from skillquest.nn.dropout import Dropout
+from skillquest.nn.sampling import sample_categorical
 
 
 class SkillPrior(nn.Module):
@@ -65,12 +66,8 @@ class SkillPrior(nn.Module):
         if greedy:
             return logits.argmax(-1)
         values, indices = torch.topk(logits / temperature, min(top_k, logits.shape[-1]), -1)
-        # Inverse-CDF draw over the k candidates: the same distribution as multinomial at a
-        # fraction of its per-call cost, which counts n times per chunk.
-        cdf = values.softmax(-1).cumsum(-1)
-        u = torch.rand(cdf.shape[0], 1, generator=generator, device=cdf.device) * cdf[:, -1:]
-        choice = (cdf <= u).sum(-1, keepdim=True).clamp_max(cdf.shape[-1] - 1)
-        return indices.gather(-1, choice).squeeze(-1)
+        choice = sample_categorical(values, generator)
+        return indices.gather(-1, choice[:, None]).squeeze(-1)
 
     @torch.no_grad()
     def sample(
