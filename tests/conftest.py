@@ -65,3 +65,19 @@ def smooth_actions(b: int, t: int, a: int, seed: int = 0) -> torch.Tensor:
     phase = torch.rand(b, 1, a, generator=g) * 6.28
     amp = torch.rand(b, 1, a, generator=g) * 0.5 + 0.3
     return (amp * torch.sin(6.28 * freq * time + phase) + 0.1 * torch.cos(3.14 * time)).clamp(-1, 1)
+
+
+def assert_executes_chunks_in_order(policy, batch: dict, steps: int) -> None:
+    """select_action over `steps` steps: one chunk per execution horizon, its first actions
+    returned in order (the same global seed gives the same chunk)."""
+    torch.manual_seed(0)
+    chunk = policy.predict_action_chunk(batch)
+    calls = []
+    original = policy.predict_action_chunk
+    policy.predict_action_chunk = lambda b, **kw: calls.append(1) or original(b, **kw)
+    torch.manual_seed(0)
+    policy.reset()
+    actions = [policy.select_action(batch) for _ in range(steps)]
+    horizon = policy.execution_horizon
+    assert len(calls) == -(-steps // horizon)
+    torch.testing.assert_close(torch.stack(actions[:horizon], 1), chunk[:, :horizon])

@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import assert_executes_chunks_in_order
 
 from skillquest.policies.act import ACTPolicy, act_config
 
@@ -68,16 +69,7 @@ def test_padded_actions_do_not_count():
 
 
 def test_select_action_executes_two_actions_per_chunk_in_order():
-    policy = tiny().eval()
-    data = batch()
-    chunk = policy.predict_action_chunk(data)
-    calls = []
-    original = policy.predict_action_chunk
-    policy.predict_action_chunk = lambda b: calls.append(1) or original(b)
-    policy.reset()
-    actions = [policy.select_action(data) for _ in range(6)]
-    assert len(calls) == 3
-    torch.testing.assert_close(torch.stack(actions[:2], 1), chunk[:, :2])
+    assert_executes_chunks_in_order(tiny().eval(), batch(), steps=6)
 
 
 def test_inference_is_deterministic_and_save_load_round_trips(tmp_path):

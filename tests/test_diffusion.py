@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import assert_executes_chunks_in_order
 
 from skillquest.policies.diffusion import DiffusionPolicy, diffusion_config
 
@@ -67,18 +68,7 @@ def test_sampling_is_reproducible_from_a_generator():
 
 
 def test_select_action_executes_the_chunk_in_order():
-    policy = tiny().eval()
-    data = batch()
-    torch.manual_seed(0)
-    chunk = policy.predict_action_chunk(data)
-    calls = []
-    original = policy.predict_action_chunk
-    policy.predict_action_chunk = lambda b: calls.append(1) or original(b)
-    torch.manual_seed(0)
-    policy.reset()
-    actions = [policy.select_action(data) for _ in range(8)]
-    assert len(calls) == 2
-    torch.testing.assert_close(torch.stack(actions[:4], 1), chunk[:, :4])
+    assert_executes_chunks_in_order(tiny().eval(), batch(), steps=8)
 
 
 def test_save_load_gives_identical_outputs(tmp_path):

@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import assert_executes_chunks_in_order
 
 from skillquest.policies.resnet_t import ResNetTPolicy, resnet_t_config
 
@@ -59,19 +60,7 @@ def test_loss_falls_when_overfitting_a_tiny_batch():
 
 
 def test_select_action_predicts_every_step():
-    policy = tiny().eval()
-    calls = []
-    original = policy.predict_action_chunk
-    policy.predict_action_chunk = lambda b, **kw: calls.append(1) or original(b, **kw)
-    data = batch()
-    torch.manual_seed(0)
-    expected = original(data)[:, 0]
-    torch.manual_seed(0)
-    policy.reset()
-    torch.testing.assert_close(policy.select_action(data), expected)
-    for _ in range(4):
-        policy.select_action(data)
-    assert len(calls) == 5
+    assert_executes_chunks_in_order(tiny().eval(), batch(), steps=5)
 
 
 def test_sampling_is_reproducible_and_greedy_is_deterministic():

@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import assert_executes_chunks_in_order
 
 from skillquest.policies.vqbet import VQBeTPolicy, focal_loss, vqbet_config
 
@@ -84,18 +85,7 @@ def test_two_phases_freeze_each_other_and_losses_fall():
 
 
 def test_select_action_executes_two_of_five_in_order():
-    policy = tiny().eval()
-    data = batch()
-    torch.manual_seed(0)
-    chunk = policy.predict_action_chunk(data)
-    calls = []
-    original = policy.predict_action_chunk
-    policy.predict_action_chunk = lambda b: calls.append(1) or original(b)
-    torch.manual_seed(0)
-    policy.reset()
-    actions = [policy.select_action(data) for _ in range(6)]
-    assert len(calls) == 3
-    torch.testing.assert_close(torch.stack(actions[:2], 1), chunk[:, :2])
+    assert_executes_chunks_in_order(tiny().eval(), batch(), steps=6)
 
 
 def test_sampling_is_reproducible_and_save_load_round_trips(tmp_path):

@@ -59,6 +59,15 @@ def _coerce(hint: Any, value: Any) -> Any:
     return value
 
 
+def config_from_preset(
+    cls: type[C], presets: dict[str, dict[str, Any]], preset: str, **fields: Any
+) -> C:
+    """`cls` built from a named preset's fields, overridden by `fields`."""
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(presets)}")
+    return config_from_dict(cls, {**presets[preset], **fields})
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from skillquest.nn import ObservationEncoder, TaskEncoder, sinusoidal_positions
 from skillquest.policies.base import Batch, Policy, first_tensor
-from skillquest.serialization import config_from_dict
+from skillquest.serialization import config_from_preset
 
 
 @dataclass
@@ -70,10 +70,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 def diffusion_config(
     preset: str, action_dim: int, obs_shapes: dict[str, tuple[int, ...]], **overrides: Any
 ) -> DiffusionConfig:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    fields = {**PRESETS[preset], **overrides, "action_dim": action_dim, "obs_shapes": obs_shapes}
-    return config_from_dict(DiffusionConfig, fields)
+    return config_from_preset(
+        DiffusionConfig, PRESETS, preset, **overrides, action_dim=action_dim, obs_shapes=obs_shapes
+    )
 
 
 class ConvBlock(nn.Sequential):

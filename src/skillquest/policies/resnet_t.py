@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from skillquest.nn import ObservationEncoder, TaskEncoder, Transformer, sinusoidal_positions
 from skillquest.nn.sampling import sample_categorical
 from skillquest.policies.base import Batch, Policy
-from skillquest.serialization import config_from_dict
+from skillquest.serialization import config_from_preset
 
 
 @dataclass
@@ -69,10 +69,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 def resnet_t_config(
     preset: str, action_dim: int, obs_shapes: dict[str, tuple[int, ...]], **overrides: Any
 ) -> ResNetTConfig:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    fields = {**PRESETS[preset], **overrides, "action_dim": action_dim, "obs_shapes": obs_shapes}
-    return config_from_dict(ResNetTConfig, fields)
+    return config_from_preset(
+        ResNetTConfig, PRESETS, preset, **overrides, action_dim=action_dim, obs_shapes=obs_shapes
+    )
 
 
 class GMMHead(nn.Module):

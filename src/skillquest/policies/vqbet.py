@@ -24,7 +24,7 @@ from vector_quantize_pytorch import ResidualVQ
 from skillquest.nn import ObservationEncoder, TaskEncoder, Transformer, sinusoidal_positions
 from skillquest.nn.sampling import sample_categorical
 from skillquest.policies.base import Batch, Policy, eval_mode
-from skillquest.serialization import config_from_dict
+from skillquest.serialization import config_from_preset
 
 
 @dataclass
@@ -84,10 +84,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 def vqbet_config(
     preset: str, action_dim: int, obs_shapes: dict[str, tuple[int, ...]], **overrides: Any
 ) -> VQBeTConfig:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    fields = {**PRESETS[preset], **overrides, "action_dim": action_dim, "obs_shapes": obs_shapes}
-    return config_from_dict(VQBeTConfig, fields)
+    return config_from_preset(
+        VQBeTConfig, PRESETS, preset, **overrides, action_dim=action_dim, obs_shapes=obs_shapes
+    )
 
 
 def mlp(d_in: int, hidden: int, d_out: int, layers: int) -> nn.Sequential:

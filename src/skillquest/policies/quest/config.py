@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from skillquest.serialization import config_from_dict
+from skillquest.serialization import config_from_dict, config_from_preset
 from skillquest.tokenizer import TokenizerConfig
 
 Stage = Literal["tokenizer", "prior", "finetune"]
@@ -93,13 +93,11 @@ def quest_config(
 ) -> QuestConfig:
     """A QuestConfig from a preset name, with any field overridden; `tokenizer` overrides
     are a dict of TokenizerConfig fields."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    fields = {**PRESETS[preset], **overrides}
     tokenizer = {
         "action_dim": action_dim,
-        **PRESETS[preset].get("tokenizer", {}),
-        **overrides.get("tokenizer", {}),
+        **PRESETS.get(preset, {}).get("tokenizer", {}),
+        **overrides.pop("tokenizer", {}),
     }
-    fields["tokenizer"] = tokenizer
-    return config_from_dict(QuestConfig, {**fields, "obs_shapes": obs_shapes})
+    return config_from_preset(
+        QuestConfig, PRESETS, preset, **overrides, tokenizer=tokenizer, obs_shapes=obs_shapes
+    )
