@@ -19,19 +19,15 @@ import torch
 from torch import Tensor, nn
 
 from skillquest.nn import ObservationEncoder, TaskEncoder, Transformer, sinusoidal_positions
-from skillquest.policies.base import Batch, Policy, first_tensor
+from skillquest.policies.base import Batch, Policy, PolicyInputs, first_tensor
 from skillquest.serialization import config_from_preset
 
 
 @dataclass
-class ACTConfig:
+class ACTConfig(PolicyInputs):
     """Defaults: the QueST paper's ACT (hidden 256, 8 heads, 4 encoder / 7 decoder layers,
     CVAE encoder 4 layers, KL weight 10, chunk 16, execute 2)."""
 
-    action_dim: int
-    obs_shapes: dict[str, tuple[int, ...]]
-    num_tasks: int | None = None
-    task_emb_dim: int | None = None
     obs_history: int = 1
     chunk_size: int = 16
     execution_horizon: int = 2
@@ -47,11 +43,7 @@ class ACTConfig:
     lowdim_embed_dim: int = 128
 
     def __post_init__(self) -> None:
-        self.obs_shapes = {k: tuple(v) for k, v in self.obs_shapes.items()}
-        if self.action_dim < 1:
-            raise ValueError(f"action_dim must be positive, got {self.action_dim}")
-        if (self.num_tasks is None) == (self.task_emb_dim is None):
-            raise ValueError("give exactly one of num_tasks (task ids) or task_emb_dim")
+        super().__post_init__()
         if not 1 <= self.execution_horizon <= self.chunk_size:
             raise ValueError(
                 f"execution_horizon must be in [1, chunk_size={self.chunk_size}], "

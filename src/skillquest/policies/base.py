@@ -14,6 +14,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -22,6 +23,24 @@ from torch import Tensor, nn
 from skillquest.serialization import PretrainedMixin
 
 Batch = Mapping[str, Any]
+
+
+@dataclass
+class PolicyInputs:
+    """The fields every baseline's config starts with: what it acts on and how the task
+    is given (`num_tasks` for a learned embedding per task id, or `task_emb_dim`)."""
+
+    action_dim: int
+    obs_shapes: dict[str, tuple[int, ...]]
+    num_tasks: int | None = None
+    task_emb_dim: int | None = None
+
+    def __post_init__(self) -> None:
+        self.obs_shapes = {k: tuple(v) for k, v in self.obs_shapes.items()}
+        if self.action_dim < 1:
+            raise ValueError(f"action_dim must be positive, got {self.action_dim}")
+        if (self.num_tasks is None) == (self.task_emb_dim is None):
+            raise ValueError("give exactly one of num_tasks (task ids) or task_emb_dim")
 
 
 @contextmanager

@@ -18,16 +18,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from skillquest.nn import ObservationEncoder, TaskEncoder, sinusoidal_positions
-from skillquest.policies.base import Batch, Policy, first_tensor
+from skillquest.policies.base import Batch, Policy, PolicyInputs, first_tensor
 from skillquest.serialization import config_from_preset
 
 
 @dataclass
-class DiffusionConfig:
-    action_dim: int
-    obs_shapes: dict[str, tuple[int, ...]]
-    num_tasks: int | None = None
-    task_emb_dim: int | None = None
+class DiffusionConfig(PolicyInputs):
     obs_history: int = 1
     horizon: int = 16  # predicted actions (LIBERO in the paper: 32)
     execution_horizon: int = 8  # (LIBERO: 16)
@@ -43,10 +39,8 @@ class DiffusionConfig:
     lowdim_embed_dim: int = 128
 
     def __post_init__(self) -> None:
-        self.obs_shapes = {k: tuple(v) for k, v in self.obs_shapes.items()}
+        super().__post_init__()
         self.down_dims = tuple(self.down_dims)
-        if (self.num_tasks is None) == (self.task_emb_dim is None):
-            raise ValueError("give exactly one of num_tasks (task ids) or task_emb_dim")
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise ValueError(
                 f"horizon {self.horizon} must be divisible by 2^{len(self.down_dims) - 1} "

@@ -18,19 +18,15 @@ from torch import Tensor, nn
 
 from skillquest.nn import ObservationEncoder, TaskEncoder, Transformer, sinusoidal_positions
 from skillquest.nn.sampling import sample_categorical
-from skillquest.policies.base import Batch, Policy
+from skillquest.policies.base import Batch, Policy, PolicyInputs
 from skillquest.serialization import config_from_preset
 
 
 @dataclass
-class ResNetTConfig:
+class ResNetTConfig(PolicyInputs):
     """Defaults: the QueST paper's tuned ResNet-T (trunk 256 wide x 6 layers) and the
     authors' GMM head (5 modes, min std 1e-4, softplus, 2 hidden layers of 1024)."""
 
-    action_dim: int
-    obs_shapes: dict[str, tuple[int, ...]]
-    num_tasks: int | None = None
-    task_emb_dim: int | None = None
     obs_history: int = 10
     dim: int = 256
     layers: int = 6
@@ -45,11 +41,7 @@ class ResNetTConfig:
     greedy: bool = False  # the mean of the most likely mode instead of a sample
 
     def __post_init__(self) -> None:
-        self.obs_shapes = {k: tuple(v) for k, v in self.obs_shapes.items()}
-        if self.action_dim < 1:
-            raise ValueError(f"action_dim must be positive, got {self.action_dim}")
-        if (self.num_tasks is None) == (self.task_emb_dim is None):
-            raise ValueError("give exactly one of num_tasks (task ids) or task_emb_dim")
+        super().__post_init__()
         if self.obs_history < 1 or self.gmm_modes < 1 or self.gmm_min_std <= 0:
             raise ValueError("need obs_history >= 1, gmm_modes >= 1 and gmm_min_std > 0")
 

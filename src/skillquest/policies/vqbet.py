@@ -23,18 +23,14 @@ from vector_quantize_pytorch import ResidualVQ
 
 from skillquest.nn import ObservationEncoder, TaskEncoder, Transformer, sinusoidal_positions
 from skillquest.nn.sampling import sample_categorical
-from skillquest.policies.base import Batch, Policy, eval_mode
+from skillquest.policies.base import Batch, Policy, PolicyInputs, eval_mode
 from skillquest.serialization import config_from_preset
 
 
 @dataclass
-class VQBeTConfig:
+class VQBeTConfig(PolicyInputs):
     """Defaults: the authors' VQ-BeT settings for the QueST paper."""
 
-    action_dim: int
-    obs_shapes: dict[str, tuple[int, ...]]
-    num_tasks: int | None = None
-    task_emb_dim: int | None = None
     stage: Literal["vq", "gpt"] = "vq"
     obs_history: int = 10
     chunk_size: int = 5
@@ -58,9 +54,7 @@ class VQBeTConfig:
     lowdim_embed_dim: int = 128
 
     def __post_init__(self) -> None:
-        self.obs_shapes = {k: tuple(v) for k, v in self.obs_shapes.items()}
-        if (self.num_tasks is None) == (self.task_emb_dim is None):
-            raise ValueError("give exactly one of num_tasks (task ids) or task_emb_dim")
+        super().__post_init__()
         if self.stage not in ("vq", "gpt"):
             raise ValueError(f"stage must be 'vq' or 'gpt', got {self.stage!r}")
         if not 1 <= self.execution_horizon <= self.chunk_size:
