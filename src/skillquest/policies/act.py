@@ -102,10 +102,6 @@ class ACTPolicy(Policy):
         self.action_head = nn.Linear(c.dim, c.action_dim)
 
     @property
-    def execution_horizon(self) -> int:
-        return self.config.execution_horizon
-
-    @property
     def sequence_length(self) -> int:
         return self.config.chunk_size
 

@@ -115,9 +115,9 @@ class Policy(PretrainedMixin, nn.Module, ABC):
             raise ValueError(f"{type(self).__name__} has no stage {stage!r}")
 
     @property
-    @abstractmethod
     def execution_horizon(self) -> int:
-        """T_a: actions executed from each chunk before replanning."""
+        """T_a: actions executed from each chunk before replanning (the config's field)."""
+        return self.config.execution_horizon
 
     @abstractmethod
     def forward(self, batch: Batch) -> tuple[Tensor, dict[str, float]]: ...

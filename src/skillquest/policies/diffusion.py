@@ -175,10 +175,6 @@ class DiffusionPolicy(Policy):
             encoder.set_stats(stats)
 
     @property
-    def execution_horizon(self) -> int:
-        return self.config.execution_horizon
-
-    @property
     def sequence_length(self) -> int:
         return self.config.horizon
 

@@ -125,10 +125,6 @@ class VQBeTPolicy(Policy):
         self.set_stage(c.stage)
 
     @property
-    def execution_horizon(self) -> int:
-        return self.config.execution_horizon
-
-    @property
     def sequence_length(self) -> int:
         return self.config.chunk_size
 

@@ -45,10 +45,6 @@ class QuestPolicy(Policy):
         self.set_stage(c.stage)
 
     @property
-    def execution_horizon(self) -> int:
-        return self.config.execution_horizon
-
-    @property
     def sequence_length(self) -> int:
         return self.config.tokenizer.sequence_length
 
