@@ -182,6 +182,12 @@ def test_resumed_run_ends_with_the_same_weights(demos, tmp_path):
             assert torch.equal(a, b), (stage, name)
         rows = [json.loads(x) for x in (tmp_path / f"a-{stage}" / "metrics.jsonl").open()]
         assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]
+        # The logged training time goes on from the checkpoint's, not from zero.
+        b = tmp_path / f"b-{stage}"
+        state = torch.load(b / "checkpoints" / "step_0000003" / "training_state.pt")
+        rows = [json.loads(x) for x in (b / "metrics.jsonl").open()]
+        assert [r["step"] for r in rows] == [1, 2, 3, 4, 4, 5, 6]
+        assert state["elapsed_s"] > 0 and rows[4]["time_s"] >= round(state["elapsed_s"], 2)
 
 
 def test_eval_returns_per_task_success_and_writes_eval_info(demos, tmp_path):
@@ -221,6 +227,10 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     # Run again without --resume: refused, with a message saying how to continue.
     assert main([*train, "2"]) == 2
     assert "resume" in capsys.readouterr().err
+    # Resume only with the settings the run was started with.
+    assert main([*train, "tokenizer=3,prior=2", "--resume"]) == 2
+    assert "other settings (stages)" in capsys.readouterr().err
+    assert json.loads((run / "config.json").read_text())["stages"]["tokenizer"]["steps"] == 2
     fewshot = tmp_path / "fewshot"
     args = ["finetune", "--from", str(run), *common, "--tasks", "button-press-topdown"]
     args += ["--run", str(fewshot), "--demos", "1", "--epochs", "1"]
@@ -256,3 +266,41 @@ def test_cli_trains_and_evaluates_a_baseline_without_special_cases(policy, demos
     assert all((run / stage / "metrics.jsonl").exists() for stage in stages)
     assert main(["eval", "--run", str(run), "--episodes", "1", "--envs-per-task", "1"]) == 0
     assert "| reach |" in capsys.readouterr().out
+
+
+def test_cli_compare_trains_evaluates_and_times_each_policy(demos, tmp_path, capsys):
+    from skillquest.cli import main
+
+    data, _ = demos
+    out = tmp_path / "cmp"
+    args = ["compare", "--policies", "quest,resnet_t", "--data", str(data), "--tasks", "reach"]
+    args += ["--run", str(out), "--batch-size", "8", "--episodes", "1", "--envs-per-task", "1"]
+    args += ["--latency-repeats", "2"]
+    assert main([*args, "--steps", "tokenizer=2,prior=3,train=4"]) == 0
+    summary = json.loads((out / "comparison.json").read_text())
+    assert summary["runs"]["quest"]["steps"] == {"tokenizer": 2, "prior": 3}
+    assert summary["runs"]["resnet_t"]["steps"] == {"train": 4}
+    for r in summary["runs"].values():
+        assert r["chunk_latency_ms_b1"] > 0 and set(r["per_task"]) == {"reach"}
+    assert summary["runs"]["resnet_t"]["chunk_length"] == 1
+    table = (out / "comparison.md").read_text()
+    assert table.startswith("| task | quest | resnet_t |") and "chunk latency" in table
+    assert "| reach |" in capsys.readouterr().out
+    assert main([*args, "--steps", "2"]) == 2  # the runs exist: resume or a new folder
+    assert "resume" in capsys.readouterr().err
+    assert main([*args, "--resume", "--steps", "tokenizer=2,prior=3,train=4"]) == 0
+    assert main([*args, "--policies", "quest,bc", "--steps", "1"]) == 2
+    assert "unknown policies ['bc']" in capsys.readouterr().err
+    assert main([*args, "--steps", "tokenizer=2,prior=3"]) == 2
+    assert "'train': give its length" in capsys.readouterr().err
+
+
+def test_comparison_table_refuses_runs_on_other_tasks():
+    from skillquest.evaluate import comparison_table, eval_info
+
+    ids = task_ids()
+    a = eval_info({"reach": [(True, 10)]}, ids)
+    b = eval_info({"door-open": [(False, 500)]}, ids)
+    assert "| reach | 100.0 | 100.0 |" in comparison_table({"x": a, "y": a})
+    with pytest.raises(ValueError, match="other tasks"):
+        comparison_table({"x": a, "y": b})

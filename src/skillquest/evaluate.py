@@ -1,9 +1,10 @@
-"""Batched MetaWorld evaluation: many episodes at once, one policy call per step for all
-live envs; per-task success, `eval_info.json` and a markdown table.
+"""Batched evaluation on MetaWorld and LIBERO: many episodes at once, one policy call per
+step for all live envs; per-task success, `eval_info.json` and a markdown table.
 
-Episode e of a task starts from the layout of seed `episode_seed(eval_seed, e)`, so the
-same seed gives the same layouts whatever the batch composition, and the evaluation
+MetaWorld: episode e of a task starts from the layout of seed `episode_seed(eval_seed, e)`,
+so the same seed gives the same layouts whatever the batch composition, and the evaluation
 layouts differ from the collection ones (collection seed 0, evaluation seed 1 by default).
+LIBERO: episode e starts from the suite's shipped initial state e, as in the reference.
 """
 
 from __future__ import annotations
@@ -15,24 +16,94 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from skillquest.data.collect import episode_seed
+from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
-from skillquest.policies.base import Policy
+from skillquest.policies.base import Policy, eval_mode
 from skillquest.serialization import atomic_write_text
 
 
 @dataclass
 class EvalConfig:
     episodes: int = 50  # per task (the paper: 50)
-    seed: int = 1
-    max_steps: int = mw.MAX_EPISODE_STEPS
+    seed: int = 1  # MetaWorld layouts (LIBERO starts from its shipped initial states)
+    max_steps: int | None = None  # None: the suite's (MetaWorld 500, LIBERO 600)
     envs_per_task: int = 10  # episodes of a task that run at the same time
     videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
+
+
+class Envs(Protocol):
+    """What the rollout loop needs of a benchmark: envs per task, episode starts, steps."""
+
+    max_steps: int
+    upside_down: bool  # camera images as rendered by OpenGL; flipped for videos
+
+    def make(self, task: str) -> Any: ...
+
+    def reset(self, env: Any, task: str, episode: int) -> dict[str, np.ndarray]: ...
+
+    def step(self, env: Any, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
+        """Observations, success, and whether the env ended the episode itself."""
+        ...
+
+    def close(self, env: Any) -> None: ...
+
+
+@dataclass
+class MetaWorldEnvs:
+    """Episode e of a task starts from the layout of seed `episode_seed(seed, e)`."""
+
+    obs_keys: tuple[str, ...]
+    image_size: int = 128
+    seed: int = 1
+    max_steps: int = mw.MAX_EPISODE_STEPS
+    upside_down: bool = False
+
+    def make(self, task: str) -> Any:
+        return mw.make_env(task, self.seed, self.obs_keys, self.image_size)
+
+    def reset(self, env: Any, task: str, episode: int) -> dict[str, np.ndarray]:
+        state = mw.reset(env, episode_seed(self.seed, episode))
+        return mw.observe(env, state, self.obs_keys)
+
+    def step(self, env: Any, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
+        state, _, _, truncated, info = env.step(action)
+        return mw.observe(env, state, self.obs_keys), bool(info["success"]), bool(truncated)
+
+    def close(self, env: Any) -> None:
+        mw.close(env)
+
+
+@dataclass
+class LiberoEnvs:
+    """Episode e of a task starts from the suite's shipped initial state e (mod 50)."""
+
+    suite: str
+    obs_keys: tuple[str, ...]
+    image_size: int = 128
+    max_steps: int = lb.MAX_EPISODE_STEPS
+    upside_down: bool = True
+
+    def make(self, task: str) -> Any:
+        return lb.make_env(self.suite, task, self.obs_keys, self.image_size)
+
+    def reset(self, env: Any, task: str, episode: int) -> dict[str, np.ndarray]:
+        states = lb.init_states(self.suite, task)
+        raw = lb.reset(env, states[episode % len(states)])
+        return lb.observe(raw, self.obs_keys)
+
+    def step(self, env: Any, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
+        raw, success = lb.step(env, action)
+        return lb.observe(raw, self.obs_keys), success, False
+
+    def close(self, env: Any) -> None:
+        lb.close(env)
 
 
 @dataclass
@@ -53,11 +124,33 @@ def evaluate_metaworld(
     config: EvalConfig,
     out_dir: str | Path | None = None,
 ) -> dict:
-    """Roll out `config.episodes` episodes per task; returns (and writes) eval_info."""
+    """Roll out `config.episodes` episodes per MetaWorld task; returns (and writes) eval_info."""
+    shapes = policy.config.obs_shapes
+    envs = MetaWorldEnvs(tuple(shapes), _image_size(shapes), config.seed)
+    return rollout(policy, envs, tasks, task_ids, config, out_dir)
+
+
+def _image_size(shapes: dict[str, tuple[int, ...]]) -> int:
+    sizes = [s[-1] for s in shapes.values() if len(s) == 3]
+    return sizes[0] if sizes else 128
+
+
+def rollout(
+    policy: Policy,
+    envs: Envs,
+    tasks: Sequence[str],
+    task_ids: dict[str, int],
+    config: EvalConfig,
+    out_dir: str | Path | None = None,
+    task_embs: dict[str, torch.Tensor] | None = None,
+) -> dict:
+    """Many episodes at once: one batched policy call per step for all live envs.
+    `task_embs` (per task) go into the batch as `task_emb` for language-conditioned
+    policies."""
     shapes = policy.config.obs_shapes
     obs_keys = tuple(shapes)
     image_keys = [k for k in obs_keys if len(shapes[k]) == 3]
-    image_size = shapes[image_keys[0]][-1] if image_keys else 128
+    max_steps = config.max_steps or envs.max_steps
     history = policy.config.obs_history
     policy.eval()
     torch.manual_seed(config.seed)  # the policy's sampling, so that a rerun is identical
@@ -66,10 +159,10 @@ def evaluate_metaworld(
     for task in tasks:
         pending[task] = deque(range(config.episodes))
         for _ in range(min(config.envs_per_task, config.episodes)):
-            env = mw.make_env(task, config.seed, obs_keys, image_size)
-            slots.append(_Slot(task, task_ids[task], env))
+            slots.append(_Slot(task, task_ids[task], envs.make(task)))
     results: dict[str, list[tuple[bool, int]]] = {t: [] for t in tasks}
     task_id = torch.tensor([s.task_id for s in slots])
+    task_emb = None if task_embs is None else torch.stack([task_embs[s.task] for s in slots])
     active = torch.zeros(len(slots), dtype=torch.bool)
 
     def start(i: int) -> None:
@@ -78,9 +171,8 @@ def evaluate_metaworld(
             active[i] = False
             return
         slot.episode = pending[slot.task].popleft()
-        state = mw.reset(slot.env, episode_seed(config.seed, slot.episode))
+        obs = envs.reset(slot.env, slot.task, slot.episode)
         slot.steps = 0
-        obs = mw.observe(slot.env, state, obs_keys)
         slot.history = deque([obs] * history, maxlen=history)
         record = bool(image_keys) and slot.episode < config.videos
         slot.frames = [obs[image_keys[0]]] if record else None
@@ -100,26 +192,30 @@ def evaluate_metaworld(
                 k: torch.from_numpy(np.stack([[o[k] for o in s.history or ()] for s in slots]))
                 for k in obs_keys
             }  # each (S, h, ...)
-            actions = policy.select_action({"obs": obs, "task_id": task_id}, active=active)
+            batch = {"obs": obs, "task_id": task_id}
+            if task_emb is not None:
+                batch["task_emb"] = task_emb
+            actions = policy.select_action(batch, active=active)
             actions = actions.float().cpu().numpy()
             t1 = time.perf_counter()
             finished = []
             for i in active.nonzero().squeeze(1).tolist():
                 slot = slots[i]
-                state, _, _, truncated, info = slot.env.step(actions[i])
+                obs_now, success, ended = envs.step(slot.env, actions[i])
                 slot.steps += 1
                 env_steps += 1
                 assert slot.history is not None
-                obs_now = mw.observe(slot.env, state, obs_keys)
                 slot.history.append(obs_now)
                 if slot.frames is not None:
                     slot.frames.append(obs_now[image_keys[0]])
-                success = bool(info["success"])
-                if success or truncated or slot.steps >= config.max_steps:
+                if success or ended or slot.steps >= max_steps:
                     results[slot.task].append((success, slot.steps))
                     if slot.frames is not None and out_dir is not None:
                         name = f"{slot.task}_ep{slot.episode}_{'success' if success else 'fail'}"
-                        write_video(Path(out_dir) / "videos" / f"{name}.mp4", slot.frames)
+                        frames = (
+                            [f[:, ::-1] for f in slot.frames] if envs.upside_down else slot.frames
+                        )
+                        write_video(Path(out_dir) / "videos" / f"{name}.mp4", frames)
                     finished.append(i)
                     bar.update(1)
             if finished:
@@ -131,7 +227,7 @@ def evaluate_metaworld(
             env_s += t2 - t1
     elapsed = time.perf_counter() - began
     for slot in slots:
-        mw.close(slot.env)
+        envs.close(slot.env)
     info = eval_info(results, task_ids)
     info["overall"].update(
         eval_s=round(elapsed, 2),
@@ -143,6 +239,19 @@ def evaluate_metaworld(
     if out_dir is not None:
         write_report(info, Path(out_dir))
     return info
+
+
+@torch.no_grad()
+def chunk_latency_ms(policy: Policy, batch: dict, repeats: int = 50, warmup: int = 3) -> float:
+    """Median wall time of one `predict_action_chunk` call on `batch`, in milliseconds."""
+    times = []
+    with eval_mode(policy):
+        for i in range(warmup + repeats):
+            start = time.perf_counter()
+            policy.predict_action_chunk(batch)
+            if i >= warmup:
+                times.append(time.perf_counter() - start)
+    return 1000 * float(np.median(times))
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
@@ -206,4 +315,25 @@ def results_table(infos: Sequence[dict]) -> str:
     lines.append(
         f"| **mean over tasks** | **{cell(mean)}** | {infos[0]['overall']['n_episodes']} |"
     )
+    return "\n".join(lines) + "\n"
+
+
+def comparison_table(
+    infos: dict[str, dict], extra_rows: dict[str, dict[str, str]] | None = None
+) -> str:
+    """Markdown table with one column per named eval_info: success per task, the mean, then
+    `extra_rows` (row label -> cell per name)."""
+    names = list(infos)
+    tasks = [t["task"] for t in infos[names[0]]["per_task"]]
+    for name in names[1:]:
+        if [t["task"] for t in infos[name]["per_task"]] != tasks:
+            raise ValueError(f"{name} was evaluated on other tasks than {names[0]}")
+    lines = ["| task | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for i, task in enumerate(tasks):
+        cells = [f"{infos[n]['per_task'][i]['pc_success']:.1f}" for n in names]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    means = [f"**{infos[n]['overall']['mean_task_pc_success']:.1f}**" for n in names]
+    lines.append("| **mean over tasks** | " + " | ".join(means) + " |")
+    for label, cells in (extra_rows or {}).items():
+        lines.append(f"| {label} | " + " | ".join(cells[n] for n in names) + " |")
     return "\n".join(lines) + "\n"

@@ -7,20 +7,33 @@ A run folder:
     runs/<name>/<stage>/                 each stage's checkpoints and metrics.jsonl
     runs/<name>/policy/                  the trained policy (config.json + model.safetensors)
     runs/<name>/eval/                    eval_info.json, results.md
+
+A comparison (`compare`) holds one run folder per policy and comparison.{json,md}.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import torch
 
 from skillquest.data.collect import CollectConfig, collect
 from skillquest.data.dataset import DemoDataset
+from skillquest.data.language import CLIP_MODEL, embed_instructions
+from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
-from skillquest.evaluate import EvalConfig, evaluate_metaworld, write_report
+from skillquest.evaluate import (
+    Envs,
+    EvalConfig,
+    LiberoEnvs,
+    MetaWorldEnvs,
+    chunk_latency_ms,
+    comparison_table,
+    rollout,
+    write_report,
+)
 from skillquest.policies import Policy, load_policy, make_policy
 from skillquest.serialization import atomic_write_text, config_from_dict
 from skillquest.train import TrainConfig, Trainer
@@ -31,34 +44,102 @@ class RunConfig:
     data_dir: str
     tasks: tuple[str, ...]
     policy: str = "quest"
+    suite: str = "metaworld"  # or a LIBERO suite: libero_90, libero_10, ...
     obs_keys: tuple[str, ...] = ("obs_gt",)
     preset: str = "small"
-    image_size: int = 128  # of <camera>_rgb observations
+    image_size: int = 128  # of camera observations
     num_demos: int | None = None  # per task; None: all
+    demo_indices: tuple[int, ...] | None = None  # or exactly these demos (demo_<i>)
     stages: dict[str, TrainConfig] = field(default_factory=dict)  # per training stage
     finetune_from: str | None = None  # a run whose policy this one fine-tunes
+    # LIBERO: the task is given by its instruction, embedded by a frozen text encoder.
+    text_encoder: str = "clip"  # clip | hash (skillquest.data.language)
+    text_model: str = CLIP_MODEL  # for clip: a hub id or a local folder
+
+    def __post_init__(self) -> None:
+        if self.suite != "metaworld" and self.suite not in lb.SUITES:
+            raise ValueError(
+                f"unknown suite {self.suite!r}; choose metaworld or one of {lb.SUITES}"
+            )
+
+    @property
+    def is_libero(self) -> bool:
+        return self.suite != "metaworld"
 
 
-def task_ids() -> dict[str, int]:
-    """One id per MetaWorld task (all 50), so pretraining and fine-tuning share them."""
-    return {t: i for i, t in enumerate(mw.all_tasks())}
+def task_ids(suite: str = "metaworld") -> dict[str, int]:
+    """One id per task of the benchmark (MetaWorld: all 50; LIBERO: every suite's tasks),
+    so pretraining and fine-tuning share them."""
+    if suite == "metaworld":
+        return {t: i for i, t in enumerate(mw.all_tasks())}
+    names = dict.fromkeys(t for s in lb.SUITES for t in lb.task_names(s))
+    return {t: i for i, t in enumerate(names)}
 
 
-def load_dataset(run: RunConfig, policy: Policy) -> DemoDataset:
-    files = [Path(run.data_dir) / f"{t}.hdf5" for t in run.tasks]
+def resolve_tasks(suite: str, spec: str) -> tuple[str, ...]:
+    """Task names from the command line: MetaWorld's sets (ml45, mt50, …), LIBERO's `all`
+    (the suite's tasks), or a comma-separated list."""
+    if suite == "metaworld":
+        return tuple(mw.task_set(spec))
+    if spec == "all":
+        return tuple(lb.task_names(suite))
+    tasks = tuple(spec.split(","))
+    for t in tasks:
+        lb.task_index(suite, t)  # a clear error for a task of another suite
+    return tasks
+
+
+def task_embeddings(run: RunConfig, tasks: tuple[str, ...], run_dir: Path) -> dict | None:
+    """LIBERO: each task's instruction embedding (cached in the run folder); else None."""
+    if not run.is_libero:
+        return None
+    instructions = {t: lb.instruction(run.suite, t) for t in tasks}
+    embs = embed_instructions(
+        list(instructions.values()), run.text_encoder, run.text_model, cache_dir=run_dir
+    )
+    return {t: embs[i] for t, i in instructions.items()}
+
+
+def demo_files(run: RunConfig) -> list[Path]:
+    if run.is_libero:
+        return [Path(run.data_dir) / lb.demo_file(run.suite, t) for t in run.tasks]
+    return [Path(run.data_dir) / f"{t}.hdf5" for t in run.tasks]
+
+
+def load_dataset(run: RunConfig, policy: Policy, run_dir: Path) -> DemoDataset:
     return DemoDataset(
-        files,
+        demo_files(run),
         run.obs_keys,
-        task_ids(),
+        task_ids(run.suite),
         policy.sequence_length,
         policy.config.obs_history,
         run.num_demos,
+        run.demo_indices,
+        task_embeddings(run, run.tasks, run_dir),
     )
 
 
-def save_run_config(run: RunConfig, run_dir: Path) -> None:
+def start_run(run: RunConfig, run_dir: Path, resume: bool) -> None:
+    """Write the run's config.json; an existing run is only continued (`resume`), and only
+    with the settings it was started with."""
+    path = run_dir / "config.json"
+    if path.exists():
+        if not resume:
+            raise FileExistsError(
+                f"{run_dir} already holds a run: pass resume to continue it, or choose a new "
+                "run folder"
+            )
+        saved = load_run_config(run_dir)
+        changed = [
+            f.name for f in fields(RunConfig) if getattr(saved, f.name) != getattr(run, f.name)
+        ]
+        if changed:
+            raise ValueError(
+                f"{path} was started with other settings ({', '.join(changed)}): resume it "
+                "with those, or choose a new run folder"
+            )
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "config.json", json.dumps(asdict(run), indent=2) + "\n")
+    atomic_write_text(path, json.dumps(asdict(run), indent=2) + "\n")
 
 
 def load_run_config(run_dir: str | Path) -> RunConfig:
@@ -84,10 +165,17 @@ def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
     """Every training stage of the policy in order (QueST: tokenizer, then prior with the
     tokenizer frozen); saves runs/<name>/policy."""
     run_dir = Path(run_dir)
-    shapes = {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys}
-    policy = make_policy(run.policy, run.preset, mw.ACTION_DIM, shapes, num_tasks=len(task_ids()))
-    save_run_config(run, run_dir)
-    dataset = load_dataset(run, policy)
+    start_run(run, run_dir, resume)
+    if run.is_libero:
+        shapes = {k: lb.obs_shape(k, run.image_size) for k in run.obs_keys}
+        task = {"task_emb_dim": len(next(iter(task_embeddings(run, run.tasks, run_dir).values())))}
+        action_dim = lb.ACTION_DIM
+    else:
+        shapes = {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys}
+        task = {"num_tasks": len(task_ids())}
+        action_dim = mw.ACTION_DIM
+    policy = make_policy(run.policy, run.preset, action_dim, shapes, **task)
+    dataset = load_dataset(run, policy, run_dir)
     policy.set_obs_stats(dataset.obs_stats())
     for stage in policy.training_stages:
         _run_stage(policy, stage, run, dataset, run_dir, resume)
@@ -110,10 +198,13 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
         policy=pretrained.policy,
         preset=pretrained.preset,
         obs_keys=tuple(policy.config.obs_shapes),
+        image_size=pretrained.image_size,
+        text_encoder=pretrained.text_encoder,
+        text_model=pretrained.text_model,
         stages={policy.finetune_stage: next(iter(run.stages.values()))},
     )
-    save_run_config(run, run_dir)
-    dataset = load_dataset(run, policy)
+    start_run(run, run_dir, resume)
+    dataset = load_dataset(run, policy, run_dir)
     _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)
     policy.save_pretrained(run_dir / "policy")
     return policy
@@ -124,9 +215,26 @@ def evaluate_run(
 ) -> dict:
     run = load_run_config(run_dir)
     policy = load_policy(Path(run_dir) / "policy")
-    return evaluate_metaworld(
-        policy, tasks or run.tasks, task_ids(), config, Path(run_dir) / "eval"
-    )
+    return evaluate_policy(policy, run, Path(run_dir), config, tasks, Path(run_dir) / "eval")
+
+
+def evaluate_policy(
+    policy: Policy,
+    run: RunConfig,
+    run_dir: Path,
+    config: EvalConfig,
+    tasks: tuple[str, ...] | None = None,
+    out_dir: Path | None = None,
+) -> dict:
+    """Roll the policy out on the run's benchmark (or on other `tasks` of it)."""
+    tasks = tasks or run.tasks
+    keys = tuple(policy.config.obs_shapes)
+    if run.is_libero:
+        envs: Envs = LiberoEnvs(run.suite, keys, run.image_size)
+    else:
+        envs = MetaWorldEnvs(keys, run.image_size, config.seed)
+    embs = task_embeddings(run, tasks, run_dir)
+    return rollout(policy, envs, tasks, task_ids(run.suite), config, out_dir, embs)
 
 
 def evaluate_checkpoints(
@@ -144,8 +252,8 @@ def evaluate_checkpoints(
     infos = {}
     for checkpoint in found:
         out = run_dir / "eval" / "checkpoints" / checkpoint.name
-        infos[checkpoint.name] = evaluate_metaworld(
-            load_policy(checkpoint), tasks or run.tasks, task_ids(), config, out
+        infos[checkpoint.name] = evaluate_policy(
+            load_policy(checkpoint), run, run_dir, config, tasks, out
         )
     best = max(infos, key=lambda k: infos[k]["overall"]["mean_task_pc_success"])
     info = {
@@ -155,6 +263,63 @@ def evaluate_checkpoints(
     }
     write_report(info, run_dir / "eval")
     return info
+
+
+def last_metrics(run_dir: Path, stage: str) -> dict:
+    """The last logged row of a stage: its step and training time (resumes included)."""
+    lines = (run_dir / stage / "metrics.jsonl").read_text().splitlines()
+    return json.loads(lines[-1])
+
+
+def compare(
+    runs: dict[str, RunConfig],
+    out: str | Path,
+    config: EvalConfig,
+    resume: bool = False,
+    latency_repeats: int = 50,
+) -> dict:
+    """Train every run (out/<name>), evaluate each on the same seeds and episodes, time
+    one chunk at batch 1 on this machine; writes out/comparison.json and .md."""
+    out = Path(out)
+    infos, results = {}, {}
+    for name, run in runs.items():
+        run_dir = out / name
+        policy = train(run, run_dir, resume)
+        infos[name] = evaluate_run(run_dir, config)
+        one = load_dataset(run, policy, run_dir).batch(torch.tensor([0]))
+        results[name] = {
+            "policy": run.policy,
+            "preset": run.preset,
+            "params_m": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
+            "steps": {s: last_metrics(run_dir, s)["step"] for s in policy.training_stages},
+            "train_s": {s: last_metrics(run_dir, s)["time_s"] for s in policy.training_stages},
+            "chunk_latency_ms_b1": round(chunk_latency_ms(policy, one, latency_repeats), 2),
+            "chunk_length": policy.predict_action_chunk(one).shape[1],
+            "execution_horizon": policy.execution_horizon,
+            "mean_task_pc_success": infos[name]["overall"]["mean_task_pc_success"],
+            "per_task": {t["task"]: t["pc_success"] for t in infos[name]["per_task"]},
+        }
+    rows = {
+        "parameters (M)": {n: f"{r['params_m']:.2f}" for n, r in results.items()},
+        "gradient steps": {n: "+".join(map(str, r["steps"].values())) for n, r in results.items()},
+        "training time (s)": {n: f"{sum(r['train_s'].values()):.0f}" for n, r in results.items()},
+        "chunk latency, batch 1 (ms)": {
+            n: f"{r['chunk_latency_ms_b1']:.1f}" for n, r in results.items()
+        },
+        "actions executed / predicted": {
+            n: f"{r['execution_horizon']} / {r['chunk_length']}" for n, r in results.items()
+        },
+    }
+    summary = {
+        "eval": asdict(config),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "runs": results,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "comparison.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "comparison.md", comparison_table(infos, rows))
+    return summary
 
 
 # The demo: easy-to-learn tasks, state observations, the small preset, 2 CPU cores.

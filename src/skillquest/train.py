@@ -103,6 +103,7 @@ class Trainer:
             self.optimizer, lambda s: lr_factor(s, config)
         )
         self.step = 0
+        self.elapsed_s = 0.0  # training time over all sessions of this run, resumes included
 
     # ---- checkpoints ---------------------------------------------------------------------
     @property
@@ -122,6 +123,7 @@ class Trainer:
             self.policy.save_pretrained(tmp)
             state = {
                 "step": self.step,
+                "elapsed_s": self.elapsed_s,
                 "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(),
                 "torch_rng": torch.get_rng_state(),
@@ -146,6 +148,7 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         self.step = state["step"]
+        self.elapsed_s = state["elapsed_s"]
 
     # ---- loop ----------------------------------------------------------------------------
     def train_step(self, batch: dict) -> dict[str, float]:
@@ -175,15 +178,16 @@ class Trainer:
         writer = _tensorboard(self.dir)
         log = open(self.dir / "metrics.jsonl", "a")  # noqa: SIM115 - open for the whole loop
         self.policy.train()
-        start = time.perf_counter()
+        start, before = time.perf_counter(), self.elapsed_s
         with log, tqdm(total=c.steps, initial=self.step, desc=self.dir.name, unit="step") as bar:
             while self.step < c.steps:
                 index = batch_indices(len(self.dataset), c.batch_size, c.seed, self.step)
                 metrics = self.train_step(self.dataset.batch(index))
                 self.step += 1
+                self.elapsed_s = before + time.perf_counter() - start
                 bar.update(1)
                 if self.step % c.log_every == 0 or self.step == c.steps:
-                    row = {"step": self.step, "time_s": round(time.perf_counter() - start, 2)}
+                    row = {"step": self.step, "time_s": round(self.elapsed_s, 2)}
                     row.update({k: round(v, 6) for k, v in metrics.items()})
                     log.write(json.dumps(row) + "\n")
                     log.flush()

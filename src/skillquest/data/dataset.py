@@ -3,6 +3,10 @@
 Actions past the end of an episode repeat its last action and are flagged in
 `action_is_pad`; observations before its start repeat its first one. Everything is held in
 memory as one array per key, so a batch is a few gathers (`DemoDataset.batch`).
+
+Files in the robomimic layout: ours (MetaWorld, `data.attrs['task']`, images (T, 3, H, W))
+and the official LIBERO ones (`<task>_demo.hdf5`, images (T, H, W, 3), turned channels-first
+here; the instruction of a task comes from the benchmark, as in the reference code).
 """
 
 from __future__ import annotations
@@ -26,10 +30,16 @@ class DemoDataset:
         sequence_length: int = 32,
         obs_history: int = 1,
         num_demos: int | None = None,
+        demo_indices: Sequence[int] | None = None,
+        task_embs: Mapping[str, Tensor] | None = None,
     ) -> None:
         """`files`: one HDF5 file per task (`data/demo_i/...`); `task_ids`: the task-id of
-        each file's task (its `data.attrs['task']`, else its file name); `num_demos`: use
-        only the first n demos of each file (e.g. 5 for few-shot)."""
+        each file's task (see `task_name`); `num_demos`: use only the first n demos of each
+        file (e.g. 5 for few-shot), or `demo_indices`: those demos (`demo_<i>`);
+        `task_embs`: an embedding per task (e.g. of its instruction), put in every batch
+        as `task_emb`."""
+        if num_demos is not None and demo_indices is not None:
+            raise ValueError("give num_demos or demo_indices, not both")
         if not files:
             raise ValueError("no demonstration files given")
         self.obs_keys = tuple(obs_keys)
@@ -39,11 +49,13 @@ class DemoDataset:
         self.tasks: list[str] = []
         offset = 0
         for file in files:
-            task, episodes = _read_file(Path(file), self.obs_keys, num_demos)
+            task, episodes = _read_file(Path(file), self.obs_keys, num_demos, demo_indices)
             if task not in task_ids:
                 raise ValueError(
                     f"{file}: task {task!r} has no task id (known: {sorted(task_ids)})"
                 )
+            if task_embs is not None and task not in task_embs:
+                raise ValueError(f"{file}: no task embedding for task {task!r}")
             self.tasks.append(task)
             for ep_actions, ep_obs in episodes:
                 if actions and ep_actions.shape[1] != actions[0].shape[1]:
@@ -65,6 +77,13 @@ class DemoDataset:
         self.episode_start = torch.from_numpy(np.concatenate(starts))
         self.episode_end = torch.from_numpy(np.concatenate(ends))
         self.num_episodes = len(actions)
+        # One row per task id, so that a batch's embeddings are one gather.
+        self.task_embs = None
+        if task_embs is not None:
+            rows = {task_ids[t]: torch.as_tensor(task_embs[t]).float() for t in self.tasks}
+            self.task_embs = torch.zeros(max(rows) + 1, len(next(iter(rows.values()))))
+            for i, emb in rows.items():
+                self.task_embs[i] = emb
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -84,12 +103,15 @@ class DemoDataset:
         end = self.episode_end[index][:, None]
         past = index[:, None] - (self.obs_history - 1) + torch.arange(self.obs_history)
         past = torch.maximum(past, self.episode_start[index][:, None])
-        return {
+        batch = {
             "obs": {k: v[past] for k, v in self.obs.items()},
             "actions": self.actions[torch.minimum(future, end)],
             "action_is_pad": future > end,
             "task_id": self.task_id[index],
         }
+        if self.task_embs is not None:
+            batch["task_emb"] = self.task_embs[batch["task_id"]]
+        return batch
 
     def obs_stats(self) -> dict[str, dict[str, Tensor]]:
         """Per-key mean and standard deviation of the low-dimensional observations."""
@@ -101,8 +123,32 @@ class DemoDataset:
         return stats
 
 
+def task_name(path: str | os.PathLike[str]) -> str:
+    """The task of a demonstration file: `data.attrs['task']`, else its file name (LIBERO's
+    `<task>_demo.hdf5` gives `<task>`)."""
+    path = Path(path)
+    with h5py.File(path, "r") as f:
+        return _task_of(path, f["data"])
+
+
+def _task_of(path: Path, data: h5py.Group) -> str:
+    if "task" in data.attrs:
+        return str(data.attrs["task"])
+    return path.stem.removesuffix("_demo")
+
+
+def _channels_first(value: np.ndarray) -> np.ndarray:
+    """(T, H, W, 3) images (LIBERO's layout) as (T, 3, H, W); other arrays unchanged."""
+    if value.ndim == 4 and value.shape[-1] == 3 and value.shape[1] != 3:
+        return np.ascontiguousarray(value.transpose(0, 3, 1, 2))
+    return value
+
+
 def _read_file(
-    path: Path, obs_keys: tuple[str, ...], num_demos: int | None
+    path: Path,
+    obs_keys: tuple[str, ...],
+    num_demos: int | None,
+    demo_indices: Sequence[int] | None = None,
 ) -> tuple[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]]:
     if not path.is_file():
         raise FileNotFoundError(f"demonstration file {path} does not exist")
@@ -114,8 +160,13 @@ def _read_file(
         if "data" not in f:
             raise KeyError(f"{path}: no 'data' group (expected data/demo_i/...)")
         data = f["data"]
-        task = str(data.attrs.get("task", path.stem))
+        task = _task_of(path, data)
         names = sorted((k for k in data if k.startswith("demo_")), key=lambda k: int(k[5:]))
+        if demo_indices is not None:
+            missing = [i for i in demo_indices if f"demo_{i}" not in data]
+            if missing:
+                raise ValueError(f"{path}: no demos {missing} in data/ (it has {len(names)})")
+            names = [f"demo_{i}" for i in demo_indices]
         if num_demos is not None:
             if len(names) < num_demos:
                 raise ValueError(f"{path}: {len(names)} demos, fewer than the {num_demos} asked")
@@ -133,7 +184,7 @@ def _read_file(
                         raise KeyError(
                             f"{path}: data/{name}/obs has no {key!r} (it has {sorted(demo['obs'])})"
                         )
-                    obs[key] = np.asarray(demo["obs"][key])
+                    obs[key] = _channels_first(np.asarray(demo["obs"][key]))
             except OSError as e:
                 raise ValueError(f"{path}: data/{name} cannot be read (truncated?): {e}") from e
             if actions.ndim != 2 or not np.isfinite(actions).all():
