@@ -95,10 +95,53 @@ def test_hash_embeddings_tell_instructions_apart_and_are_cached(tmp_path, monkey
         language.embed_instructions(texts, "bert")
 
 
-def test_clip_without_weights_says_what_to_do(tmp_path):
+def tiny_clip(folder):
+    """A randomly initialized CLIP text tower with a letters-only vocabulary, saved like a
+    downloaded one (config, weights, tokenizer files)."""
+    from transformers import CLIPTextConfig, CLIPTextModelWithProjection, CLIPTokenizer
+
+    folder.mkdir()
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for c in "abcdefghijklmnopqrstuvwxyz":
+        vocab[c] = len(vocab)
+        vocab[c + "</w>"] = len(vocab)
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt")).save_pretrained(folder)
+    config = CLIPTextConfig(
+        vocab_size=len(vocab),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        max_position_embeddings=32,
+        projection_dim=16,
+        bos_token_id=0,
+        eos_token_id=1,
+        pad_token_id=1,
+    )
+    torch.manual_seed(0)
+    model = CLIPTextModelWithProjection(config).eval()
+    model.save_pretrained(folder)
+    return model
+
+
+def test_clip_text_encoder_from_a_local_folder(tmp_path):
     pytest.importorskip("transformers")
+    from transformers import AutoTokenizer
+
+    model = tiny_clip(tmp_path / "clip")
+    texts = ["turn on the stove", "open the drawer"]
+    embs = language.embed_instructions(texts, "clip", str(tmp_path / "clip"))
+    assert all(e.shape == (16,) for e in embs.values())
+    assert not torch.allclose(embs[texts[0]], embs[texts[1]])
+    # Padding to 25 tokens does not change the embedding (causal text tower, EOS pooling).
+    tokens = AutoTokenizer.from_pretrained(tmp_path / "clip")(texts[0], return_tensors="pt")
+    with torch.no_grad():
+        alone = model(**tokens).text_embeds[0]
+    assert torch.allclose(embs[texts[0]], alone, atol=1e-5)
     with pytest.raises(FileNotFoundError, match="'hash'"):
-        language.embed_instructions(["turn on the stove"], "clip", str(tmp_path / "no-clip"))
+        language.embed_instructions(texts, "clip", str(tmp_path / "no-clip"))
 
 
 needs_libero = pytest.mark.skipif(
@@ -140,7 +183,10 @@ def test_train_and_evaluate_a_real_libero_task_through_the_cli(tmp_path):
         "8",
         "--run",
         str(run),
+        "--demo-indices",
+        "0,2",
     )
+    assert json.loads((run / "config.json").read_text())["demo_indices"] == [0, 2]
     assert (run / "task_embs.safetensors").exists()
     cli("eval", "--run", str(run), "--episodes", "1", "--envs-per-task", "1")
     info = json.loads((run / "eval" / "eval_info.json").read_text())

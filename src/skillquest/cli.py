@@ -41,7 +41,9 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, default=128, help="of camera observations")
     p.add_argument("--demos", type=int, default=None, help="demos per task (default: all)")
     p.add_argument(
-        "--demo-indices", default=None, help="or these demos, e.g. 1,5,10,20,45 (LIBERO 5-shot)"
+        "--demo-indices",
+        default=None,
+        help="or these demos: i,j,k, or 5shot for the authors' LIBERO subset (1,5,10,20,45)",
     )
     p.add_argument("--text-encoder", default="clip", help="LIBERO instructions: clip or hash")
     p.add_argument("--text-model", default=CLIP_MODEL, help="clip: a hub id or a local folder")
@@ -117,9 +119,12 @@ def _eval_config(args: argparse.Namespace) -> EvalConfig:
 
 def _run_config(args: argparse.Namespace) -> RunConfig:
     """What train, finetune and compare share: the data and the observations."""
+    from skillquest.envs.libero import FEWSHOT_DEMOS
     from skillquest.pipeline import RunConfig, resolve_tasks
 
     indices = args.demo_indices
+    if indices == "5shot":
+        indices = ",".join(map(str, FEWSHOT_DEMOS))
     return RunConfig(
         data_dir=args.data,
         tasks=resolve_tasks(args.suite, args.tasks),
