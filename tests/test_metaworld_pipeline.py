@@ -214,6 +214,30 @@ def test_eval_returns_per_task_success_and_writes_eval_info(demos, tmp_path):
     assert "±" in table and "mean over tasks" in table
 
 
+def test_eval_keeps_at_most_max_envs_alive_and_runs_every_episode(demos):
+    from skillquest.evaluate import MetaWorldEnvs, rollout
+
+    _, files = demos
+    policy = small_policy(DemoDataset(files, ("obs_gt",), task_ids()))
+    alive, most = set(), [0]
+
+    class Counted(MetaWorldEnvs):
+        def make(self, task):
+            env = super().make(task)
+            alive.add(id(env))
+            most[0] = max(most[0], len(alive))
+            return env
+
+        def close(self, env):
+            alive.remove(id(env))
+            super().close(env)
+
+    config = EvalConfig(episodes=3, seed=1, max_steps=15, envs_per_task=2, max_envs=3)
+    info = rollout(policy, Counted(("obs_gt",)), TASKS, task_ids(), config)
+    assert most[0] == 3 and not alive  # capped, and all closed at the end
+    assert [t["n_episodes"] for t in info["per_task"]] == [3, 3]
+
+
 def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     from skillquest.cli import main
 

@@ -105,6 +105,7 @@ def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> N
     p.add_argument("--episodes", type=int, default=50, help="per task")
     p.add_argument(seed_option, dest="eval_seed", type=int, default=1, help="evaluation seed")
     p.add_argument("--envs-per-task", type=int, default=10)
+    p.add_argument("--max-envs", type=int, default=50, help="envs alive at once, all tasks")
     p.add_argument("--videos", type=int, default=0, help="mp4s per task (camera policies)")
 
 
@@ -113,6 +114,7 @@ def _eval_config(args: argparse.Namespace) -> EvalConfig:
         episodes=args.episodes,
         seed=args.eval_seed,
         envs_per_task=args.envs_per_task,
+        max_envs=args.max_envs,
         videos=args.videos,
     )
 

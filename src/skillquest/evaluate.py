@@ -35,6 +35,7 @@ class EvalConfig:
     seed: int = 1  # MetaWorld layouts (LIBERO starts from its shipped initial states)
     max_steps: int | None = None  # None: the suite's (MetaWorld 500, LIBERO 600)
     envs_per_task: int = 10  # episodes of a task that run at the same time
+    max_envs: int = 50  # envs alive at once, over all tasks (memory: LIBERO envs are big)
     videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
 
 
@@ -154,20 +155,38 @@ def rollout(
     history = policy.config.obs_history
     policy.eval()
     torch.manual_seed(config.seed)  # the policy's sampling, so that a rerun is identical
-    slots: list[_Slot] = []
-    pending: dict[str, deque[int]] = {}
-    for task in tasks:
-        pending[task] = deque(range(config.episodes))
-        for _ in range(min(config.envs_per_task, config.episodes)):
-            slots.append(_Slot(task, task_ids[task], envs.make(task)))
+    pending = {task: deque(range(config.episodes)) for task in tasks}
+    # One opening per env a task may run at once; slots take them in task order, at most
+    # `max_envs` envs alive, and a slot whose task has no episodes left moves on.
+    openings = deque(t for t in tasks for _ in range(min(config.envs_per_task, config.episodes)))
+    slots = [_Slot("", -1, None) for _ in range(min(config.max_envs, len(openings)))]
     results: dict[str, list[tuple[bool, int]]] = {t: [] for t in tasks}
-    task_id = torch.tensor([s.task_id for s in slots])
-    task_emb = None if task_embs is None else torch.stack([task_embs[s.task] for s in slots])
+    task_id = torch.zeros(len(slots), dtype=torch.long)
+    task_emb = None
+    if task_embs is not None:
+        task_emb = torch.zeros(len(slots), len(next(iter(task_embs.values()))))
     active = torch.zeros(len(slots), dtype=torch.bool)
+
+    def open_env(i: int) -> bool:
+        """Slot i gets an env of the next task waiting for one (False: none waits)."""
+        slot = slots[i]
+        if slot.env is not None:
+            envs.close(slot.env)
+            slot.env = None
+        while openings and not pending[openings[0]]:
+            openings.popleft()  # its episodes are all taken by envs already open
+        if not openings:
+            return False
+        slot.task = openings.popleft()
+        slot.task_id, slot.env = task_ids[slot.task], envs.make(slot.task)
+        task_id[i] = slot.task_id
+        if task_emb is not None and task_embs is not None:
+            task_emb[i] = task_embs[slot.task]
+        return True
 
     def start(i: int) -> None:
         slot = slots[i]
-        if not pending[slot.task]:
+        if (slot.env is None or not pending[slot.task]) and not open_env(i):
             active[i] = False
             return
         slot.episode = pending[slot.task].popleft()
@@ -227,7 +246,8 @@ def rollout(
             env_s += t2 - t1
     elapsed = time.perf_counter() - began
     for slot in slots:
-        envs.close(slot.env)
+        if slot.env is not None:
+            envs.close(slot.env)
     info = eval_info(results, task_ids)
     info["overall"].update(
         eval_s=round(elapsed, 2),
