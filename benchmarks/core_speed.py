@@ -1,6 +1,6 @@
 """Speed of the QueST core with the paper preset, printed as JSON.
 
-    python benchmarks/core_speed.py [--threads 2] [--steps 5]
+    python benchmarks/core_speed.py [--threads 2] [--steps 5] [--setting libero-images --batch 32]
 
 - tokenizer_train_samples_per_s: stage-1 step (forward, backward, AdamW), B=256, A=4;
 - prior_train_samples_per_s: stage-2 step, B=256, context = task embedding + one 39-d
@@ -9,6 +9,9 @@
 - chunk_latency_ms_b1 / _b50: prior sampling (top-k, KV cache) + decoding all T=32 actions;
 - plan_latency_ms_b1 / _b50: the same, decoding only the T_a=8 executed actions, which is
   what select_action does.
+Settings: `metaworld-state` (default: one 39-d state, 45 task ids, A=4) or `libero-images`
+(the authors' LIBERO observations: two 128x128 cameras, joint_states, ee_pos,
+gripper_states; a 512-d instruction embedding; A=7).
 """
 
 from __future__ import annotations
@@ -36,20 +39,47 @@ def timed(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
     return sorted(times)[len(times) // 2]
 
 
-def make_batch(b: int, num_tasks: int = 45) -> dict:
-    return {
-        "obs": {"obs_gt": torch.randn(b, 1, 39)},
-        "actions": torch.rand(b, 32, 4) * 2 - 1,
-        "task_id": torch.randint(0, num_tasks, (b,)),
+# setting -> (action dim, observation shapes, task input)
+SETTINGS: dict[str, tuple[int, dict[str, tuple[int, ...]], dict[str, int]]] = {
+    "metaworld-state": (4, {"obs_gt": (39,)}, {"num_tasks": 45}),
+    "libero-images": (
+        7,
+        {
+            "agentview_rgb": (3, 128, 128),
+            "eye_in_hand_rgb": (3, 128, 128),
+            "joint_states": (7,),
+            "ee_pos": (3,),
+            "gripper_states": (2,),
+        },
+        {"task_emb_dim": 512},
+    ),
+}
+
+
+def make_batch(b: int, setting: str = "metaworld-state") -> dict:
+    action_dim, shapes, task = SETTINGS[setting]
+    obs = {
+        k: torch.randint(0, 256, (b, 1, *s), dtype=torch.uint8)
+        if len(s) == 3
+        else torch.randn(b, 1, *s)
+        for k, s in shapes.items()
     }
+    batch = {"obs": obs, "actions": torch.rand(b, 32, action_dim) * 2 - 1}
+    if "num_tasks" in task:
+        batch["task_id"] = torch.randint(0, task["num_tasks"], (b,))
+    else:
+        batch["task_emb"] = torch.randn(b, task["task_emb_dim"])
+    return batch
 
 
-def train_step_seconds(policy: QuestPolicy, stage: str, b: int, steps: int) -> float:
+def train_step_seconds(
+    policy: QuestPolicy, stage: str, b: int, steps: int, setting: str = "metaworld-state"
+) -> float:
     policy.set_stage(stage)  # type: ignore[arg-type]
     policy.train()
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-4, weight_decay=1e-4)
-    batch = make_batch(b)
+    batch = make_batch(b, setting)
 
     def step() -> None:
         loss, _ = policy(batch)
@@ -65,13 +95,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=5, help="timed train steps per stage")
     parser.add_argument("--repeats", type=int, default=20, help="timed chunks per batch size")
+    parser.add_argument("--setting", default="metaworld-state", choices=sorted(SETTINGS))
+    parser.add_argument("--batch", type=int, default=256, help="training batch size")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    policy = QuestPolicy(quest_config("paper", 4, {"obs_gt": (39,)}, num_tasks=45))
-    b = 256
+    action_dim, shapes, task = SETTINGS[args.setting]
+    policy = QuestPolicy(quest_config("paper", action_dim, shapes, **task))
+    b = args.batch
     result: dict[str, object] = {
         "preset": "paper",
+        "setting": args.setting,
+        "batch": b,
         "threads": args.threads,
         "torch": torch.__version__,
         "machine": platform.processor() or platform.machine(),
@@ -79,15 +114,15 @@ def main() -> None:
         "prior_params_m": round(sum(p.numel() for p in policy.prior.parameters()) / 1e6, 3),
     }
     result["tokenizer_train_samples_per_s"] = round(
-        b / train_step_seconds(policy, "tokenizer", b, args.steps), 1
+        b / train_step_seconds(policy, "tokenizer", b, args.steps, args.setting), 1
     )
     for stage in ("prior", "finetune"):
         result[f"{stage}_train_samples_per_s"] = round(
-            b / train_step_seconds(policy, stage, b, args.steps), 1
+            b / train_step_seconds(policy, stage, b, args.steps, args.setting), 1
         )
     policy.eval()
     for size in (1, 50):
-        batch = make_batch(size)
+        batch = make_batch(size, args.setting)
         with torch.inference_mode():
             chunk = timed(lambda batch=batch: policy.predict_action_chunk(batch), args.repeats)
             plan = timed(lambda batch=batch: policy.plan_actions(batch), args.repeats)
