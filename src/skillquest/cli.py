@@ -60,6 +60,10 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
         "--num-checkpoints", type=int, default=None, help="evenly spaced checkpoints, all kept"
     )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
+    p.add_argument("--mixed-precision", default="no", choices=["no", "bf16", "fp16"])
+    p.add_argument(
+        "--gradient-accumulation", type=int, default=1, help="micro-batches per step and process"
+    )
 
 
 def _lengths(spec: str | None, stages: tuple[str, ...]) -> dict[str, int]:
@@ -97,6 +101,8 @@ def _stage_configs(
             seed=args.seed,
             checkpoint_every=args.checkpoint_every,
             num_checkpoints=args.num_checkpoints,
+            mixed_precision=args.mixed_precision,
+            gradient_accumulation=args.gradient_accumulation,
         )
     return configs
 
@@ -197,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     from skillquest.data.collect import CollectConfig, collect
     from skillquest.envs.metaworld import task_set
     from skillquest.evaluate import results_table
+    from skillquest.train import process_state
 
+    process_state()  # joins the process group when started by `accelerate launch` / torchrun
     try:
         if args.command == "demo":
             info = pipeline.demo(args.out, args.data, episodes=args.episodes)

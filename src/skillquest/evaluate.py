@@ -147,7 +147,11 @@ def rollout(
 ) -> dict:
     """Many episodes at once: one batched policy call per step for all live envs.
     `task_embs` (per task) go into the batch as `task_emb` for language-conditioned
-    policies."""
+    policies. Under torch.distributed every process takes every N-th task, and the results
+    are gathered into one eval_info (written, with videos, by process 0)."""
+    rank, world = _process()
+    everything = list(tasks)
+    tasks = everything[rank::world]
     shapes = policy.config.obs_shapes
     obs_keys = tuple(shapes)
     image_keys = [k for k in obs_keys if len(shapes[k]) == 3]
@@ -193,7 +197,7 @@ def rollout(
         obs = envs.reset(slot.env, slot.task, slot.episode)
         slot.steps = 0
         slot.history = deque([obs] * history, maxlen=history)
-        record = bool(image_keys) and slot.episode < config.videos
+        record = bool(image_keys) and slot.episode < config.videos and rank == 0
         slot.frames = [obs[image_keys[0]]] if record else None
         active[i] = True
 
@@ -248,7 +252,13 @@ def rollout(
     for slot in slots:
         if slot.env is not None:
             envs.close(slot.env)
-    info = eval_info(results, task_ids)
+    if world > 1:
+        shares: list[Any] = [None] * world
+        torch.distributed.all_gather_object(shares, (results, env_steps, policy_s, env_s))
+        results = {t: r for share in shares for t, r in share[0].items()}
+        env_steps = sum(share[1] for share in shares)
+        policy_s, env_s = sum(sh[2] for sh in shares), sum(sh[3] for sh in shares)
+    info = eval_info({t: results[t] for t in everything}, task_ids)
     info["overall"].update(
         eval_s=round(elapsed, 2),
         env_steps=env_steps,
@@ -256,9 +266,17 @@ def rollout(
         policy_share=round(policy_s / max(policy_s + env_s, 1e-9), 3),
         config=asdict(config),
     )
-    if out_dir is not None:
+    if out_dir is not None and rank == 0:
         write_report(info, Path(out_dir))
     return info
+
+
+def _process() -> tuple[int, int]:
+    """(rank, world size) under torch.distributed, else (0, 1)."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
 
 
 @torch.no_grad()

@@ -36,7 +36,7 @@ from skillquest.evaluate import (
 )
 from skillquest.policies import Policy, load_policy, make_policy
 from skillquest.serialization import atomic_write_text, config_from_dict
-from skillquest.train import TrainConfig, Trainer
+from skillquest.train import TrainConfig, Trainer, process_state
 
 
 @dataclass
@@ -94,9 +94,10 @@ def task_embeddings(run: RunConfig, tasks: tuple[str, ...], run_dir: Path) -> di
     if not run.is_libero:
         return None
     instructions = {t: lb.instruction(run.suite, t) for t in tasks}
-    embs = embed_instructions(
-        list(instructions.values()), run.text_encoder, run.text_model, cache_dir=run_dir
-    )
+    with process_state().main_process_first():  # one process runs the encoder, the rest read
+        embs = embed_instructions(
+            list(instructions.values()), run.text_encoder, run.text_model, cache_dir=run_dir
+        )
     return {t: embs[i] for t, i in instructions.items()}
 
 
@@ -122,6 +123,7 @@ def load_dataset(run: RunConfig, policy: Policy, run_dir: Path) -> DemoDataset:
 def start_run(run: RunConfig, run_dir: Path, resume: bool) -> None:
     """Write the run's config.json; an existing run is only continued (`resume`), and only
     with the settings it was started with."""
+    state = process_state()
     path = run_dir / "config.json"
     if path.exists():
         if not resume:
@@ -138,8 +140,11 @@ def start_run(run: RunConfig, run_dir: Path, resume: bool) -> None:
                 f"{path} was started with other settings ({', '.join(changed)}): resume it "
                 "with those, or choose a new run folder"
             )
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(asdict(run), indent=2) + "\n")
+    state.wait_for_everyone()  # every process has looked before the main one writes
+    if state.is_main_process:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(asdict(run), indent=2) + "\n")
+    state.wait_for_everyone()
 
 
 def load_run_config(run_dir: str | Path) -> RunConfig:
@@ -161,6 +166,13 @@ def _run_stage(
     Trainer(policy, dataset, run.stages[stage], run_dir / stage).run(resume=resume)
 
 
+def save_policy(policy: Policy, run_dir: Path) -> None:
+    state = process_state()
+    if state.is_main_process:
+        policy.save_pretrained(run_dir / "policy")
+    state.wait_for_everyone()
+
+
 def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
     """Every training stage of the policy in order (QueST: tokenizer, then prior with the
     tokenizer frozen); saves runs/<name>/policy."""
@@ -179,7 +191,7 @@ def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
     policy.set_obs_stats(dataset.obs_stats())
     for stage in policy.training_stages:
         _run_stage(policy, stage, run, dataset, run_dir, resume)
-    policy.save_pretrained(run_dir / "policy")
+    save_policy(policy, run_dir)
     return policy
 
 
@@ -206,7 +218,7 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
     start_run(run, run_dir, resume)
     dataset = load_dataset(run, policy, run_dir)
     _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)
-    policy.save_pretrained(run_dir / "policy")
+    save_policy(policy, run_dir)
     return policy
 
 
@@ -261,7 +273,8 @@ def evaluate_checkpoints(
         "best_checkpoint": best,
         "checkpoints": {k: v["overall"]["mean_task_pc_success"] for k, v in infos.items()},
     }
-    write_report(info, run_dir / "eval")
+    if process_state().is_main_process:
+        write_report(info, run_dir / "eval")
     return info
 
 
@@ -316,9 +329,10 @@ def compare(
         "torch": torch.__version__,
         "runs": results,
     }
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "comparison.json", json.dumps(summary, indent=2) + "\n")
-    atomic_write_text(out / "comparison.md", comparison_table(infos, rows))
+    if process_state().is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "comparison.json", json.dumps(summary, indent=2) + "\n")
+        atomic_write_text(out / "comparison.md", comparison_table(infos, rows))
     return summary
 
 

@@ -10,6 +10,12 @@ A stage's folder:
 
 Batches are a function of (seed, step) and the torch RNG state is checkpointed, so a run
 killed and resumed ends with the same weights as one that never stopped.
+
+Data-parallel training runs on Hugging Face Accelerate: launched with `accelerate launch` (or
+torchrun), every process takes its share of each step's batch (`batch_size` is the global
+batch), gradients are averaged by DDP, and only the main process logs and writes
+checkpoints. `mixed_precision` (bf16, fp16 with loss scaling) and gradient accumulation
+come from the same place.
 """
 
 from __future__ import annotations
@@ -20,11 +26,14 @@ import os
 import shutil
 import tempfile
 import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import torch
+from accelerate import Accelerator, PartialState
+from accelerate.utils import gather_object, send_to_device
 from tqdm import tqdm
 
 from skillquest.data.dataset import DemoDataset
@@ -50,6 +59,14 @@ class TrainConfig:
     # Instead: this many evenly spaced checkpoints, all kept (the paper's few-shot reporting
     # takes the best of 10).
     num_checkpoints: int | None = None
+    mixed_precision: str = "no"  # no | bf16 | fp16 (fp16 with loss scaling; GPUs)
+    gradient_accumulation: int = 1  # micro-batches per optimizer step and process
+
+
+def process_state() -> PartialState:
+    """This process's place in a launch by `accelerate launch` or torchrun (one process when
+    started plainly). Machines without an accelerator train on the CPU, over gloo."""
+    return PartialState(cpu=not torch.accelerator.is_available())
 
 
 def batch_indices(num_samples: int, batch_size: int, seed: int, step: int) -> torch.Tensor:
@@ -78,8 +95,23 @@ def no_decay(name: str, param: torch.nn.Parameter) -> bool:
 
 class Trainer:
     def __init__(
-        self, policy: Policy, dataset: DemoDataset, config: TrainConfig, stage_dir: str | Path
+        self,
+        policy: Policy,
+        dataset: DemoDataset,
+        config: TrainConfig,
+        stage_dir: str | Path,
+        accelerator: Accelerator | None = None,
     ) -> None:
+        self.accelerator = accelerator or Accelerator(
+            cpu=not torch.accelerator.is_available(), mixed_precision=config.mixed_precision
+        )
+        shares = self.accelerator.num_processes * config.gradient_accumulation
+        if config.batch_size % shares:
+            raise ValueError(
+                f"batch_size {config.batch_size} must split evenly into {shares} micro-batches "
+                f"({self.accelerator.num_processes} processes x gradient_accumulation "
+                f"{config.gradient_accumulation})"
+            )
         if config.epochs is not None:
             per_epoch = math.ceil(len(dataset) / config.batch_size)
             config = replace(config, steps=config.epochs * per_epoch)
@@ -98,10 +130,13 @@ class Trainer:
             {"params": [p for n, p in named if not no_decay(n, p)]},
             {"params": [p for n, p in named if no_decay(n, p)], "weight_decay": 0.0},
         ]
-        self.optimizer = torch.optim.AdamW(groups, lr=config.lr, weight_decay=config.weight_decay)
+        optimizer = torch.optim.AdamW(groups, lr=config.lr, weight_decay=config.weight_decay)
+        # The schedule is over optimizer steps of the global batch: not handed to Accelerate,
+        # which would step it once per process.
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda s: lr_factor(s, config)
+            optimizer, lambda s: lr_factor(s, config)
         )
+        self.model, self.optimizer = self.accelerator.prepare(policy, optimizer)
         self.step = 0
         self.elapsed_s = 0.0  # training time over all sessions of this run, resumes included
 
@@ -115,9 +150,17 @@ class Trainer:
         return found[-1] if found else None
 
     def save_checkpoint(self) -> Path:
-        """Write into a temporary folder, then rename: a crash never leaves half a checkpoint."""
-        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        """Write into a temporary folder, then rename: a crash never leaves half a checkpoint.
+        The main process writes; every process's RNG state goes in."""
+        rng_states = gather_object([torch.get_rng_state()])
         final = self.checkpoint_dir / f"step_{self.step:07d}"
+        if self.accelerator.is_main_process:
+            self._write_checkpoint(final, rng_states)
+        self.accelerator.wait_for_everyone()
+        return final
+
+    def _write_checkpoint(self, final: Path, rng_states: list[torch.Tensor]) -> None:
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=self.checkpoint_dir, prefix=".tmp_"))
         try:
             self.policy.save_pretrained(tmp)
@@ -126,7 +169,7 @@ class Trainer:
                 "elapsed_s": self.elapsed_s,
                 "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(),
-                "torch_rng": torch.get_rng_state(),
+                "torch_rng": rng_states,
             }
             torch.save(state, tmp / "training_state.pt")
             if final.exists():
@@ -137,7 +180,6 @@ class Trainer:
             raise
         for old in sorted(self.checkpoint_dir.glob("step_*"))[: -self.config.keep_checkpoints]:
             shutil.rmtree(old)
-        return final
 
     def load_checkpoint(self, path: Path) -> None:
         import safetensors.torch
@@ -146,60 +188,98 @@ class Trainer:
         state = torch.load(path / "training_state.pt", weights_only=True)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["torch_rng"])
+        rng = state["torch_rng"]
+        if len(rng) == self.accelerator.num_processes:
+            torch.set_rng_state(rng[self.accelerator.process_index])
+        else:  # resumed on another number of processes: new random streams
+            torch.manual_seed(
+                self.config.seed + 1_000_003 * self.step + self.accelerator.process_index
+            )
         self.step = state["step"]
         self.elapsed_s = state["elapsed_s"]
 
     # ---- loop ----------------------------------------------------------------------------
     def train_step(self, batch: dict) -> dict[str, float]:
-        loss, metrics = self.policy(batch)
+        """One optimizer step on this process's share of the global batch, in micro-batches."""
+        acc = self.accelerator
+        micro = self.config.gradient_accumulation
+        size = len(batch["actions"]) // micro
+        totals: dict[str, float] = {}
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip)
+        for k in range(micro):
+            part = _rows(batch, slice(k * size, (k + 1) * size))
+            # Gradients are averaged across processes only after the last micro-batch.
+            with acc.no_sync(self.model) if k < micro - 1 else nullcontext():
+                loss, metrics = self.model(send_to_device(part, acc.device))
+                acc.backward(loss / micro)
+            for key, value in metrics.items():
+                totals[key] = totals.get(key, 0.0) + value / micro
+        grad_norm = acc.clip_grad_norm_(self.params, self.config.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
         self.policy.after_optimizer_step()
-        return {**metrics, "grad_norm": grad_norm.item(), "lr": self.scheduler.get_last_lr()[0]}
+        return {**totals, "grad_norm": float(grad_norm), "lr": self.scheduler.get_last_lr()[0]}
+
+    def mean_over_processes(self, metrics: dict[str, float]) -> dict[str, float]:
+        if self.accelerator.num_processes == 1:
+            return metrics
+        values = torch.tensor(list(metrics.values()), device=self.accelerator.device)
+        values = self.accelerator.reduce(values, reduction="mean")
+        return dict(zip(metrics, values.tolist(), strict=True))
 
     def run(self, resume: bool = False) -> Policy:
-        c = self.config
-        self.dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.dir / "train_config.json", json.dumps(asdict(c), indent=2) + "\n")
+        c, acc = self.config, self.accelerator
+        main = acc.is_main_process
         latest = self.latest_checkpoint()
-        if resume and latest is not None:
-            self.load_checkpoint(latest)
-        elif latest is not None:
+        if latest is not None and not resume:
             raise FileExistsError(
                 f"{self.checkpoint_dir} already holds checkpoints: pass resume to continue "
                 "that run, or choose a new run folder"
             )
+        acc.wait_for_everyone()  # every process has looked before the main one writes
+        if main:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            text = json.dumps(asdict(c), indent=2) + "\n"
+            atomic_write_text(self.dir / "train_config.json", text)
+        if latest is not None:
+            self.load_checkpoint(latest)
         else:
-            torch.manual_seed(c.seed)
-        writer = _tensorboard(self.dir)
-        log = open(self.dir / "metrics.jsonl", "a")  # noqa: SIM115 - open for the whole loop
-        self.policy.train()
+            torch.manual_seed(c.seed + acc.process_index)
+        writer = _tensorboard(self.dir) if main else None
+        log = open(self.dir / "metrics.jsonl", "a") if main else nullcontext()  # noqa: SIM115
+        self.model.train()
         start, before = time.perf_counter(), self.elapsed_s
-        with log, tqdm(total=c.steps, initial=self.step, desc=self.dir.name, unit="step") as bar:
+        bar = tqdm(
+            total=c.steps, initial=self.step, desc=self.dir.name, unit="step", disable=not main
+        )
+        with log, bar:
             while self.step < c.steps:
                 index = batch_indices(len(self.dataset), c.batch_size, c.seed, self.step)
-                metrics = self.train_step(self.dataset.batch(index))
+                mine = index[acc.process_index :: acc.num_processes]  # this process's share
+                metrics = self.train_step(self.dataset.batch(mine))
                 self.step += 1
                 self.elapsed_s = before + time.perf_counter() - start
                 bar.update(1)
                 if self.step % c.log_every == 0 or self.step == c.steps:
-                    row = {"step": self.step, "time_s": round(self.elapsed_s, 2)}
-                    row.update({k: round(v, 6) for k, v in metrics.items()})
-                    log.write(json.dumps(row) + "\n")
-                    log.flush()
-                    bar.set_postfix(loss=f"{metrics['loss']:.4f}")
-                    if writer is not None:
-                        for k, v in metrics.items():
-                            writer.add_scalar(k, v, self.step)
+                    metrics = self.mean_over_processes(metrics)
+                    if main:
+                        row = {"step": self.step, "time_s": round(self.elapsed_s, 2)}
+                        row.update({k: round(v, 6) for k, v in metrics.items()})
+                        log.write(json.dumps(row) + "\n")
+                        log.flush()
+                        bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+                        if writer is not None:
+                            for k, v in metrics.items():
+                                writer.add_scalar(k, v, self.step)
                 if self.step % c.checkpoint_every == 0 or self.step == c.steps:
                     self.save_checkpoint()
         if writer is not None:
             writer.close()
         return self.policy
+
+
+def _rows(batch: dict, rows: slice) -> dict:
+    return {k: _rows(v, rows) if isinstance(v, dict) else v[rows] for k, v in batch.items()}
 
 
 def _tensorboard(directory: Path) -> Any:
