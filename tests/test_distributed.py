@@ -30,6 +30,7 @@ SCRIPT = textwrap.dedent(
     from skillquest.train import TrainConfig, Trainer, process_state
 
     out, files, accumulation = Path(sys.argv[1]), sys.argv[2].split(","), int(sys.argv[3])
+    mode = sys.argv[4]  # straight | die (in the prior stage, at step 2) | resume
     state = process_state()
     torch.manual_seed(0)
     tokenizer = dict(encoder_dim=32, decoder_dim=32, encoder_heads=2, decoder_heads=2,
@@ -46,9 +47,17 @@ SCRIPT = textwrap.dedent(
         if stage == "prior" and state.is_main_process:
             (out / stage).mkdir(parents=True, exist_ok=True)
             safetensors.torch.save_model(policy, str(out / stage / "initial.safetensors"))
-        config = TrainConfig(steps=3, batch_size=8, lr=1e-3, log_every=1, checkpoint_every=3,
+        config = TrainConfig(steps=3, batch_size=8, lr=1e-3, log_every=1, checkpoint_every=1,
                              gradient_accumulation=accumulation)
-        Trainer(policy, ds, config, out / stage).run()
+        trainer = Trainer(policy, ds, config, out / stage)
+        if mode == "die" and stage == "prior":
+            step = trainer.train_step
+            def dies_at_step_2(batch, step=step):
+                if trainer.step == 2:
+                    raise SystemExit(3)
+                return step(batch)
+            trainer.train_step = dies_at_step_2
+        trainer.run(resume=mode == "resume")
     safetensors.torch.save_model(policy, str(out / f"rank{state.process_index}.safetensors"))
     info = evaluate_metaworld(policy, ("reach", "door-open"), task_ids(),
                               EvalConfig(episodes=2, max_steps=5, envs_per_task=2), out / "eval")
@@ -77,13 +86,14 @@ def demo_files(tmp_path_factory):
     return files
 
 
-def launch(out, files, processes: int, accumulation: int = 1) -> None:
+def launch(out, files, processes: int, accumulation: int = 1, mode: str = "straight") -> int:
     script = out.parent / "train_script.py"
     script.write_text(SCRIPT)
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
     command += [f"--nproc_per_node={processes}", str(script), str(out), ",".join(files)]
-    command += [str(accumulation)]
-    subprocess.run(command, check=True, timeout=600, capture_output=True)
+    command += [str(accumulation), mode]
+    done = subprocess.run(command, check=mode != "die", timeout=600, capture_output=True)
+    return done.returncode
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +101,9 @@ def runs(demo_files, tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     for name, processes, accumulation in (("two", 2, 1), ("one", 1, 1), ("accumulated", 1, 2)):
         launch(root / name, demo_files, processes, accumulation)
+    assert launch(root / "killed", demo_files, 2, mode="die") != 0
+    assert not (root / "killed" / "prior" / "checkpoints" / "step_0000003").exists()
+    launch(root / "killed", demo_files, 2, mode="resume")
     return root
 
 
@@ -110,7 +123,15 @@ def test_two_processes_train_like_one_with_the_same_global_batch(runs):
     # Only the main process logged and checkpointed: one row per step.
     rows = (runs / "two" / "prior" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["step"] for r in rows] == [1, 2, 3]
-    assert len(list((runs / "two" / "prior" / "checkpoints").glob("step_*"))) == 1
+    assert len(list((runs / "two" / "prior" / "checkpoints").glob("step_*"))) == 2  # kept
+
+
+def test_a_killed_two_process_run_resumes_to_the_same_weights(runs):
+    straight = safetensors.torch.load_file(runs / "two" / "rank0.safetensors")
+    for rank in (0, 1):
+        resumed = safetensors.torch.load_file(runs / "killed" / f"rank{rank}.safetensors")
+        for name, value in straight.items():
+            assert torch.allclose(resumed[name], value, atol=1e-6), (rank, name)
 
 
 def test_two_process_evaluation_gathers_every_task_once(runs):

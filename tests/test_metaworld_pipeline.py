@@ -1,6 +1,7 @@
 """Collection, dataset windows, trainer resume and evaluation on tiny MetaWorld data."""
 
 import json
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -188,6 +189,25 @@ def test_resumed_run_ends_with_the_same_weights(demos, tmp_path):
         rows = [json.loads(x) for x in (b / "metrics.jsonl").open()]
         assert [r["step"] for r in rows] == [1, 2, 3, 4, 4, 5, 6]
         assert state["elapsed_s"] > 0 and rows[4]["time_s"] >= round(state["elapsed_s"], 2)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+def test_mixed_precision_and_micro_batches_train(precision, demos, tmp_path):
+    _, files = demos
+    ds = DemoDataset(files, ("obs_gt",), task_ids())
+    policy = small_policy(ds)
+    policy.set_stage("tokenizer")
+    before = [p.detach().clone() for p in policy.parameters()]
+    config = TrainConfig(
+        steps=2, batch_size=8, log_every=1, mixed_precision=precision, gradient_accumulation=2
+    )
+    Trainer(policy, ds, config, tmp_path / precision).run()
+    rows = [json.loads(x) for x in (tmp_path / precision / "metrics.jsonl").open()]
+    assert all(np.isfinite(r["loss"]) for r in rows)
+    assert any(not torch.equal(a, b) for a, b in zip(before, policy.parameters(), strict=True))
+    assert all(p.dtype == torch.float32 for p in policy.parameters())  # weights stay fp32
+    with pytest.raises(ValueError, match="split evenly"):
+        Trainer(policy, ds, replace(config, batch_size=6, gradient_accumulation=4), tmp_path / "x")
 
 
 def test_eval_returns_per_task_success_and_writes_eval_info(demos, tmp_path):

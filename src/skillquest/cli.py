@@ -205,11 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     from skillquest.evaluate import results_table
     from skillquest.train import process_state
 
-    process_state()  # joins the process group when started by `accelerate launch` / torchrun
+    # Joins the process group when started by `accelerate launch`; only the main process prints.
+    main_process = process_state().is_main_process
+    say = print if main_process else lambda *_: None
     try:
         if args.command == "demo":
             info = pipeline.demo(args.out, args.data, episodes=args.episodes)
-            print(results_table([info]))
+            say(results_table([info]))
         elif args.command == "collect":
             files = collect(
                 CollectConfig(
@@ -224,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
                     workers=args.workers,
                 )
             )
-            print(f"{len(files)} task files in {args.out}")
+            say(f"{len(files)} task files in {args.out}")
         elif args.command in ("train", "finetune"):
             run = _run_config(args)
             if args.command == "train":
@@ -235,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
                 stages = _stage_configs(args, ("finetune",))
                 run = replace(run, finetune_from=args.from_run, stages=stages)
                 pipeline.finetune(run, args.run, args.resume)
-            print(f"policy saved to {Path(args.run) / 'policy'}")
+            say(f"policy saved to {Path(args.run) / 'policy'}")
         elif args.command == "eval":
             config = _eval_config(args)
             evaluate = (
@@ -246,8 +248,8 @@ def main(argv: list[str] | None = None) -> int:
                 suite = pipeline.load_run_config(r).suite
                 tasks = pipeline.resolve_tasks(suite, args.tasks) if args.tasks else None
                 infos.append(evaluate(r, config, tasks))
-            print(results_table(infos))
-            print(
+            say(results_table(infos))
+            say(
                 json.dumps(
                     {r: i["overall"]["pc_success"] for r, i in zip(args.run, infos, strict=True)}
                 )
@@ -270,8 +272,8 @@ def main(argv: list[str] | None = None) -> int:
             summary = pipeline.compare(
                 runs, args.run, _eval_config(args), args.resume, args.latency_repeats
             )
-            print((Path(args.run) / "comparison.md").read_text())
-            print(json.dumps({n: r["mean_task_pc_success"] for n, r in summary["runs"].items()}))
+            say((Path(args.run) / "comparison.md").read_text())
+            say(json.dumps({n: r["mean_task_pc_success"] for n, r in summary["runs"].items()}))
     except (FileNotFoundError, FileExistsError, KeyError, ValueError) as err:
         print(f"skillquest {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -14,8 +14,8 @@ killed and resumed ends with the same weights as one that never stopped.
 Data-parallel training runs on Hugging Face Accelerate: launched with `accelerate launch` (or
 torchrun), every process takes its share of each step's batch (`batch_size` is the global
 batch), gradients are averaged by DDP, and only the main process logs and writes
-checkpoints. `mixed_precision` (bf16, fp16 with loss scaling) and gradient accumulation
-come from the same place.
+checkpoints. `mixed_precision` (bf16, or fp16 with loss scaling) is torch.autocast;
+gradient accumulation splits each process's share into micro-batches.
 """
 
 from __future__ import annotations
@@ -102,9 +102,11 @@ class Trainer:
         stage_dir: str | Path,
         accelerator: Accelerator | None = None,
     ) -> None:
-        self.accelerator = accelerator or Accelerator(
-            cpu=not torch.accelerator.is_available(), mixed_precision=config.mixed_precision
-        )
+        self.accelerator = accelerator or Accelerator(cpu=not torch.accelerator.is_available())
+        if config.mixed_precision not in ("no", "bf16", "fp16"):
+            raise ValueError(
+                f"mixed_precision must be no, bf16 or fp16, got {config.mixed_precision!r}"
+            )
         shares = self.accelerator.num_processes * config.gradient_accumulation
         if config.batch_size % shares:
             raise ValueError(
@@ -136,7 +138,14 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, config)
         )
-        self.model, self.optimizer = self.accelerator.prepare(policy, optimizer)
+        self.optimizer = optimizer
+        # Accelerate places the model and wraps it in DDP; mixed precision is autocast here
+        # (Accelerate's setting is process-global, and stages may differ).
+        self.model = self.accelerator.prepare_model(policy)
+        device = self.accelerator.device.type
+        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(config.mixed_precision)
+        self.autocast = (lambda: torch.autocast(device, dtype=dtype)) if dtype else nullcontext
+        self.scaler = torch.amp.GradScaler(device) if config.mixed_precision == "fp16" else None
         self.step = 0
         self.elapsed_s = 0.0  # training time over all sessions of this run, resumes included
 
@@ -210,12 +219,20 @@ class Trainer:
             part = _rows(batch, slice(k * size, (k + 1) * size))
             # Gradients are averaged across processes only after the last micro-batch.
             with acc.no_sync(self.model) if k < micro - 1 else nullcontext():
-                loss, metrics = self.model(send_to_device(part, acc.device))
-                acc.backward(loss / micro)
+                with self.autocast():
+                    loss, metrics = self.model(send_to_device(part, acc.device))
+                loss = loss / micro
+                (self.scaler.scale(loss) if self.scaler else loss).backward()
             for key, value in metrics.items():
                 totals[key] = totals.get(key, 0.0) + value / micro
-        grad_norm = acc.clip_grad_norm_(self.params, self.config.grad_clip)
-        self.optimizer.step()
+        if self.scaler:
+            self.scaler.unscale_(self.optimizer)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip)
+        if self.scaler:
+            self.scaler.step(self.optimizer)  # skipped when the scaled gradients overflowed
+            self.scaler.update()
+        else:
+            self.optimizer.step()
         self.scheduler.step()
         self.policy.after_optimizer_step()
         return {**totals, "grad_norm": float(grad_norm), "lr": self.scheduler.get_last_lr()[0]}
