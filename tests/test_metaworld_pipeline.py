@@ -281,7 +281,8 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert main([*args, "--num-checkpoints", "2"]) == 0
     assert (fewshot / "finetune" / "metrics.jsonl").exists()
     assert len(list((fewshot / "finetune" / "checkpoints").glob("step_*"))) == 2
-    evaluate = ["eval", "--run", str(fewshot), "--episodes", "1", "--envs-per-task", "1"]
+    # --run-dir: the same option under the name torchrun lets through
+    evaluate = ["eval", "--run-dir", str(fewshot), "--episodes", "1", "--envs-per-task", "1"]
     assert main(evaluate) == 0
     assert "button-press-topdown" in capsys.readouterr().out
     assert main([*evaluate, "--best-checkpoint"]) == 0

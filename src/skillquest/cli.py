@@ -34,7 +34,10 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--tasks", required=True, help="MetaWorld: ml45, ml45-test, mt50; LIBERO: all; or a,b,c"
     )
-    p.add_argument("--run", required=True, help="run folder to create (or resume)")
+    # --run-dir: the spelling torchrun lets through (it reads --run as its --run-path).
+    p.add_argument(
+        "--run", "--run-dir", dest="run", required=True, help="run folder to create (or resume)"
+    )
     p.add_argument(
         "--obs-keys", default="obs_gt", help="comma-separated (finetune: the pretrained run's)"
     )
@@ -179,7 +182,14 @@ def main(argv: list[str] | None = None) -> int:
     _add_train_args(f)
 
     e = sub.add_parser("eval", help="evaluate trained runs on MetaWorld")
-    e.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
+    e.add_argument(
+        "--run",
+        "--run-dir",
+        dest="run",
+        action="append",
+        required=True,
+        help="run folder (repeatable)",
+    )
     e.add_argument("--tasks", default=None, help="default: the run's tasks")
     _add_eval_args(e)
     e.add_argument(

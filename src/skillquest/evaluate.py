@@ -208,7 +208,7 @@ def rollout(
     env_steps = 0
     total = len(tasks) * config.episodes
     began = time.perf_counter()
-    with tqdm(total=total, desc="evaluate", unit="episode") as bar:
+    with tqdm(total=total, desc="evaluate", unit="episode", disable=rank != 0) as bar:
         while active.any():
             t0 = time.perf_counter()
             obs = {
