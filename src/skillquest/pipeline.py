@@ -107,7 +107,8 @@ def demo_files(run: RunConfig) -> list[Path]:
     return [Path(run.data_dir) / f"{t}.hdf5" for t in run.tasks]
 
 
-def load_dataset(run: RunConfig, policy: Policy, run_dir: Path) -> DemoDataset:
+def load_dataset(run: RunConfig, policy: Policy, task_embs: dict | None) -> DemoDataset:
+    """The run's demos in the policy's windows; `task_embs` from `task_embeddings`."""
     return DemoDataset(
         demo_files(run),
         run.obs_keys,
@@ -116,7 +117,7 @@ def load_dataset(run: RunConfig, policy: Policy, run_dir: Path) -> DemoDataset:
         policy.config.obs_history,
         run.num_demos,
         run.demo_indices,
-        task_embeddings(run, run.tasks, run_dir),
+        task_embs,
     )
 
 
@@ -176,23 +177,28 @@ def save_policy(policy: Policy, run_dir: Path) -> None:
 def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
     """Every training stage of the policy in order (QueST: tokenizer, then prior with the
     tokenizer frozen); saves runs/<name>/policy."""
-    run_dir = Path(run_dir)
+    return _train(run, Path(run_dir), resume)[0]
+
+
+def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDataset]:
     start_run(run, run_dir, resume)
+    embs = task_embeddings(run, run.tasks, run_dir)
     if run.is_libero:
+        assert embs is not None
         shapes = {k: lb.obs_shape(k, run.image_size) for k in run.obs_keys}
-        task = {"task_emb_dim": len(next(iter(task_embeddings(run, run.tasks, run_dir).values())))}
+        task = {"task_emb_dim": len(next(iter(embs.values())))}
         action_dim = lb.ACTION_DIM
     else:
         shapes = {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys}
         task = {"num_tasks": len(task_ids())}
         action_dim = mw.ACTION_DIM
     policy = make_policy(run.policy, run.preset, action_dim, shapes, **task)
-    dataset = load_dataset(run, policy, run_dir)
+    dataset = load_dataset(run, policy, embs)
     policy.set_obs_stats(dataset.obs_stats())
     for stage in policy.training_stages:
         _run_stage(policy, stage, run, dataset, run_dir, resume)
     save_policy(policy, run_dir)
-    return policy
+    return policy, dataset
 
 
 def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
@@ -216,7 +222,7 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
         stages={policy.finetune_stage: next(iter(run.stages.values()))},
     )
     start_run(run, run_dir, resume)
-    dataset = load_dataset(run, policy, run_dir)
+    dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
     _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)
     save_policy(policy, run_dir)
     return policy
@@ -297,15 +303,16 @@ def compare(
     infos, results = {}, {}
     for name, run in runs.items():
         run_dir = out / name
-        policy = train(run, run_dir, resume)
+        policy, dataset = _train(run, run_dir, resume)
         infos[name] = evaluate_run(run_dir, config)
-        one = load_dataset(run, policy, run_dir).batch(torch.tensor([0]))
+        one = dataset.batch(torch.tensor([0]))
+        last = {s: last_metrics(run_dir, s) for s in policy.training_stages}
         results[name] = {
             "policy": run.policy,
             "preset": run.preset,
             "params_m": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
-            "steps": {s: last_metrics(run_dir, s)["step"] for s in policy.training_stages},
-            "train_s": {s: last_metrics(run_dir, s)["time_s"] for s in policy.training_stages},
+            "steps": {s: row["step"] for s, row in last.items()},
+            "train_s": {s: row["time_s"] for s, row in last.items()},
             "chunk_latency_ms_b1": round(chunk_latency_ms(policy, one, latency_repeats), 2),
             "chunk_length": policy.predict_action_chunk(one).shape[1],
             "execution_horizon": policy.execution_horizon,

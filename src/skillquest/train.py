@@ -37,7 +37,7 @@ from accelerate.utils import gather_object, send_to_device
 from tqdm import tqdm
 
 from skillquest.data.dataset import DemoDataset
-from skillquest.policies.base import Policy
+from skillquest.policies.base import Policy, select_rows
 from skillquest.serialization import atomic_write_text
 
 
@@ -63,10 +63,15 @@ class TrainConfig:
     gradient_accumulation: int = 1  # micro-batches per optimizer step and process
 
 
+def _cpu_only() -> bool:
+    """Machines without an accelerator train on the CPU, over gloo when distributed."""
+    return not torch.accelerator.is_available()
+
+
 def process_state() -> PartialState:
     """This process's place in a launch by `accelerate launch` or torchrun (one process when
-    started plainly). Machines without an accelerator train on the CPU, over gloo."""
-    return PartialState(cpu=not torch.accelerator.is_available())
+    started plainly)."""
+    return PartialState(cpu=_cpu_only())
 
 
 def batch_indices(num_samples: int, batch_size: int, seed: int, step: int) -> torch.Tensor:
@@ -102,7 +107,7 @@ class Trainer:
         stage_dir: str | Path,
         accelerator: Accelerator | None = None,
     ) -> None:
-        self.accelerator = accelerator or Accelerator(cpu=not torch.accelerator.is_available())
+        self.accelerator = accelerator or Accelerator(cpu=_cpu_only())
         if config.mixed_precision not in ("no", "bf16", "fp16"):
             raise ValueError(
                 f"mixed_precision must be no, bf16 or fp16, got {config.mixed_precision!r}"
@@ -216,7 +221,7 @@ class Trainer:
         totals: dict[str, float] = {}
         self.optimizer.zero_grad(set_to_none=True)
         for k in range(micro):
-            part = _rows(batch, slice(k * size, (k + 1) * size))
+            part = select_rows(batch, slice(k * size, (k + 1) * size))
             # Gradients are averaged across processes only after the last micro-batch.
             with acc.no_sync(self.model) if k < micro - 1 else nullcontext():
                 with self.autocast():
@@ -293,10 +298,6 @@ class Trainer:
         if writer is not None:
             writer.close()
         return self.policy
-
-
-def _rows(batch: dict, rows: slice) -> dict:
-    return {k: _rows(v, rows) if isinstance(v, dict) else v[rows] for k, v in batch.items()}
 
 
 def _tensorboard(directory: Path) -> Any:

@@ -54,8 +54,9 @@ def eval_mode(module: nn.Module) -> Iterator[None]:
         module.train(was_training)
 
 
-def select_rows(batch: Batch, rows: Tensor) -> dict[str, Any]:
-    """The batch restricted to `rows` (a bool mask or indices), nested dicts included."""
+def select_rows(batch: Batch, rows: Tensor | slice) -> dict[str, Any]:
+    """The batch restricted to `rows` (a bool mask, indices or a slice), nested dicts
+    included."""
     return {
         k: select_rows(v, rows) if isinstance(v, Mapping) else v[rows] for k, v in batch.items()
     }
