@@ -49,3 +49,31 @@ def test_eval_of_a_camera_policy_writes_videos(tmp_path):
     assert info["per_task"][0]["n_episodes"] == 2
     videos = list((tmp_path / "videos").glob("reach_ep0_*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 0
+
+
+def test_flipped_corner4_is_the_authors_corner_camera():
+    """The authors' `corner_rgb` (quest/utils/metaworld_utils.py, MetaWorldWrapper): corner2
+    moved to (0.75, 0.075, 0.7), rendered by gymnasium's OffScreenViewer (an upright image)
+    and flipped vertically. MetaWorld v3's corner4 sits there with corner2's orientation; our
+    corner4_rgb must be that image pixel for pixel, and no other camera is."""
+    import mujoco
+    from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
+
+    size = 64
+    env = mw.make_env("pick-place", 3, ("corner4_rgb", "corner2_rgb"), size)
+    try:
+        mw.reset(env, 3)
+        before = mw.render_camera(env, "corner2")
+        corner2 = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, "corner2")
+        assert corner2 == 2  # the authors set model.cam_pos[2]
+        env.model.cam_pos[corner2] = [0.75, 0.075, 0.7]
+        mujoco.mj_forward(env.model, env.data)  # the camera's world pose, as after a reset
+        ours = {"corner4": mw.render_camera(env, "corner4"), "corner2": before}
+        viewer = OffScreenViewer(env.model, env.data, size, size)
+        authors = viewer.render("rgb_array", camera_id=corner2)[::-1].transpose(2, 0, 1)
+        viewer.close()
+    finally:
+        mw.close(env)
+    assert authors.std() > 5  # a scene
+    np.testing.assert_array_equal(ours["corner4"], authors)
+    assert np.abs(ours["corner2"].astype(int) - authors).mean() > 10

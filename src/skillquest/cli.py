@@ -1,6 +1,7 @@
 """The `skillquest` command: it parses arguments and calls `skillquest.pipeline`.
 
 skillquest demo                                   collect → train → eval, small, CPU
+skillquest protocols [NAME]                       the paper's experiments, value by value
 skillquest collect metaworld --tasks ml45 --out data/metaworld
 skillquest train --data data/metaworld --tasks ml45 --preset paper --run runs/ml45
 skillquest finetune --from runs/ml45 --data data/metaworld --tasks ml45-test --run runs/ml45-5shot
@@ -13,54 +14,98 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from skillquest.data.language import CLIP_MODEL
 from skillquest.evaluate import EvalConfig
 from skillquest.policies import POLICIES
+from skillquest.protocols import PROTOCOLS, Protocol, get_protocol
 from skillquest.train import TrainConfig
 
 if TYPE_CHECKING:
     from skillquest.pipeline import RunConfig
 
 
+# Options a protocol may set: their built-in values when neither it nor the user gives them.
+TRAIN_DEFAULTS: dict[str, Any] = {
+    "suite": "metaworld",
+    "tasks": None,
+    "obs_keys": "obs_gt",
+    "image_size": 128,
+    "demos": None,
+    "demo_indices": None,
+    "steps": None,
+    "epochs": None,
+    "batch_size": "128",
+    "lr": 1e-4,
+    "weight_decay": 1e-4,
+    "warmup_steps": 0,
+    "grad_clip": 100.0,
+    "num_checkpoints": None,
+    "augmentation": True,
+}
+NEW_POLICY_DEFAULTS = {**TRAIN_DEFAULTS, "preset": "small"}  # train, compare
+EVAL_DEFAULTS: dict[str, Any] = {"episodes": 50, "best_checkpoint": False}
+COLLECT_DEFAULTS: dict[str, Any] = {
+    "tasks": "ml45",
+    "obs_keys": "obs_gt,robot_state",
+    "image_size": 128,
+    "demos": 100,
+    "noise": 0.2,
+    "all_episodes": False,
+}
+
+
+def _add_protocol_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--protocol",
+        default=None,
+        choices=sorted(PROTOCOLS),
+        help="start from a paper protocol (skillquest protocols); options given override it",
+    )
+
+
 def _add_train_args(p: argparse.ArgumentParser) -> None:
+    _add_protocol_arg(p)
     p.add_argument(
         "--data", required=True, help="MetaWorld: <task>.hdf5 files; LIBERO: the datasets folder"
     )
-    p.add_argument("--suite", default="metaworld", help="metaworld, or libero_90, libero_10, …")
-    p.add_argument(
-        "--tasks", required=True, help="MetaWorld: ml45, ml45-test, mt50; LIBERO: all; or a,b,c"
-    )
+    p.add_argument("--suite", help="metaworld, or libero_90, libero_10, … (default metaworld)")
+    p.add_argument("--tasks", help="MetaWorld: ml45, ml45-test, mt50; LIBERO: all; or a,b,c")
     # --run-dir: the spelling torchrun lets through (it reads --run as its --run-path).
     p.add_argument(
         "--run", "--run-dir", dest="run", required=True, help="run folder to create (or resume)"
     )
     p.add_argument(
-        "--obs-keys", default="obs_gt", help="comma-separated (finetune: the pretrained run's)"
+        "--obs-keys", help="comma-separated (default obs_gt; finetune: the pretrained run's)"
     )
-    p.add_argument("--image-size", type=int, default=128, help="of camera observations")
-    p.add_argument("--demos", type=int, default=None, help="demos per task (default: all)")
+    p.add_argument("--image-size", type=int, help="of camera observations (default 128)")
+    p.add_argument("--demos", type=int, help="demos per task (default: all)")
     p.add_argument(
         "--demo-indices",
-        default=None,
-        help="or these demos: i,j,k, or 5shot for the authors' LIBERO subset (1,5,10,20,45)",
+        help="or these demos: i,j,k, or 5shot for the authors' LIBERO subset (0,12,24,36,49)",
     )
     p.add_argument("--text-encoder", default="clip", help="LIBERO instructions: clip or hash")
     p.add_argument("--text-model", default=CLIP_MODEL, help="clip: a hub id or a local folder")
     length = "N for every stage, or STAGE=N,STAGE=N (QueST: tokenizer, prior)"
-    p.add_argument("--steps", default=None, help=f"optimizer steps: {length}")
-    p.add_argument("--epochs", default=None, help=f"passes over the data: {length}")
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--warmup-steps", type=int, default=0, help="linear learning-rate warmup")
-    p.add_argument("--grad-clip", type=float, default=100.0)
+    p.add_argument("--steps", help=f"optimizer steps: {length}")
+    p.add_argument("--epochs", help=f"passes over the data: {length}")
+    p.add_argument("--batch-size", help="N, or STAGE=N,... (default 128)")
+    p.add_argument("--lr", type=float, help="peak learning rate (default 1e-4)")
+    p.add_argument("--weight-decay", type=float, help="AdamW (default 1e-4)")
+    p.add_argument("--warmup-steps", type=int, help="linear learning-rate warmup (default 0)")
+    p.add_argument("--grad-clip", type=float, help="gradient-norm clip (default 100)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=1000)
+    p.add_argument("--num-checkpoints", type=int, help="evenly spaced checkpoints, all kept")
     p.add_argument(
-        "--num-checkpoints", type=int, default=None, help="evenly spaced checkpoints, all kept"
+        "--no-augmentation",
+        dest="augmentation",
+        action="store_const",
+        const=False,
+        help="train on camera images without colour jitter and random shifts",
     )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
     p.add_argument("--mixed-precision", default="no", choices=["no", "bf16", "fp16"])
@@ -86,10 +131,11 @@ def _lengths(spec: str | None, stages: tuple[str, ...]) -> dict[str, int]:
 def _stage_configs(
     args: argparse.Namespace, stages: tuple[str, ...], known: tuple[str, ...] | None = None
 ) -> dict[str, TrainConfig]:
-    """Training settings of `stages`; --steps/--epochs may also name other `known` stages
-    (those of the other policies of a comparison)."""
+    """Training settings of `stages`; --steps/--epochs/--batch-size may also name other
+    `known` stages (those of the other policies of a comparison)."""
     known = known or stages
     steps, epochs = _lengths(args.steps, known), _lengths(args.epochs, known)
+    batch_sizes = _lengths(args.batch_size, known)
     configs = {}
     for stage in stages:
         if (stage in steps) == (stage in epochs):
@@ -97,8 +143,9 @@ def _stage_configs(
         configs[stage] = TrainConfig(
             steps=steps.get(stage, 0),
             epochs=epochs.get(stage),
-            batch_size=args.batch_size,
+            batch_size=batch_sizes.get(stage, 128),
             lr=args.lr,
+            weight_decay=args.weight_decay,
             warmup_steps=args.warmup_steps,
             grad_clip=args.grad_clip,
             seed=args.seed,
@@ -106,12 +153,84 @@ def _stage_configs(
             num_checkpoints=args.num_checkpoints,
             mixed_precision=args.mixed_precision,
             gradient_accumulation=args.gradient_accumulation,
+            augmentation=args.augmentation,
         )
     return configs
 
 
+def _stage_spec(values: dict[str, int]) -> str:
+    return ",".join(f"{stage}={n}" for stage, n in values.items())
+
+
+def _protocol_values(protocol: Protocol, command: str, policy: str | None) -> dict[str, Any]:
+    """The options `protocol` sets for `command` (and `policy`), in the CLI's spelling."""
+    if command == "collect":
+        return {
+            "tasks": protocol.tasks,
+            # obs_gt too: the same files then also serve the state-based variant.
+            "obs_keys": ",".join(dict.fromkeys(("obs_gt", *protocol.obs_keys))),
+            "image_size": protocol.image_size,
+            "demos": protocol.collect_demos,
+            "noise": protocol.noise,
+            "all_episodes": not protocol.successful_only,
+        }
+    if command == "eval":
+        return {"episodes": protocol.episodes, "best_checkpoint": protocol.report != "final"}
+    assert policy is not None
+    plans = protocol.stages(policy)
+    values: dict[str, Any] = {
+        "suite": protocol.suite,
+        "tasks": protocol.tasks,
+        "obs_keys": ",".join(protocol.obs_keys),
+        "image_size": protocol.image_size,
+        "demos": protocol.demos,
+        "demo_indices": ",".join(map(str, protocol.demo_indices))
+        if protocol.demo_indices
+        else None,
+        "epochs": _stage_spec({s: plan.epochs for s, plan in plans.items()}),
+        "batch_size": _stage_spec({s: plan.batch_size for s, plan in plans.items()}),
+        "lr": protocol.lr,
+        "weight_decay": protocol.weight_decay,
+        "warmup_steps": protocol.warmup_steps,
+        "grad_clip": protocol.grad_clip,
+        "num_checkpoints": protocol.num_checkpoints,
+        "augmentation": protocol.augmentation,
+    }
+    if command in ("train", "compare"):
+        values["preset"] = protocol.preset
+    if command == "finetune" and policy == "quest":
+        values["decoder_loss_weight"] = protocol.decoder_loss_weight
+    return values
+
+
+def _apply_protocol(
+    args: argparse.Namespace, command: str, defaults: dict[str, Any], policy: str | None = None
+) -> argparse.Namespace:
+    """Fill the options not given from the protocol (if any), then from `defaults`, in a
+    copy of `args`; returns the copy and the given options that differ from the protocol."""
+    args = argparse.Namespace(**vars(args))
+    protocol = get_protocol(args.protocol) if getattr(args, "protocol", None) else None
+    values = _protocol_values(protocol, command, policy) if protocol else {}
+    if values.get("epochs") and args.steps is not None:  # stages given in steps drop epochs
+        stages = tuple(protocol.stages(policy)) if policy else ()
+        by_steps, epochs = _lengths(args.steps, stages), _lengths(values["epochs"], stages)
+        values["epochs"] = _stage_spec({s: n for s, n in epochs.items() if s not in by_steps})
+        values["epochs"] = values["epochs"] or None
+    overrides = {}
+    for name in {**defaults, **values}:
+        given = getattr(args, name, None)
+        if given is None:
+            setattr(args, name, values.get(name, defaults.get(name)))
+        elif name in values and given != values[name]:
+            overrides[name] = given
+    if getattr(args, "steps", None) is not None and protocol is not None:
+        overrides["steps"] = args.steps
+    args.overrides = overrides
+    return args
+
+
 def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> None:
-    p.add_argument("--episodes", type=int, default=50, help="per task")
+    p.add_argument("--episodes", type=int, help="per task (default 50)")
     p.add_argument(seed_option, dest="eval_seed", type=int, default=1, help="evaluation seed")
     p.add_argument("--envs-per-task", type=int, default=10)
     p.add_argument("--max-envs", type=int, default=50, help="envs alive at once, all tasks")
@@ -133,6 +252,8 @@ def _run_config(args: argparse.Namespace) -> RunConfig:
     from skillquest.envs.libero import FEWSHOT_DEMOS
     from skillquest.pipeline import RunConfig, resolve_tasks
 
+    if args.tasks is None:
+        raise ValueError("give the tasks (--tasks) or a protocol (--protocol)")
     indices = args.demo_indices
     if indices == "5shot":
         indices = ",".join(map(str, FEWSHOT_DEMOS))
@@ -146,7 +267,29 @@ def _run_config(args: argparse.Namespace) -> RunConfig:
         demo_indices=tuple(int(i) for i in indices.split(",")) if indices else None,
         text_encoder=args.text_encoder,
         text_model=args.text_model,
+        protocol=args.protocol,
+        overrides=args.overrides,
     )
+
+
+def _protocols_text(name: str | None) -> str:
+    if name is None:
+        width = max(map(len, PROTOCOLS))
+        rows = [f"{n:<{width}}  {p.summary}" for n, p in PROTOCOLS.items()]
+        return "\n".join([*rows, "", "skillquest protocols NAME: every value and its source"])
+    protocol = get_protocol(name)
+    lines = [f"{protocol.name}: {protocol.summary}"]
+    for f in fields(protocol):
+        if f.name in ("name", "summary", "sources", "training"):
+            continue
+        lines.append(f"  {f.name}: {getattr(protocol, f.name)}")
+    lines.append("  training (epochs / batch size per stage):")
+    for policy, plans in protocol.training.items():
+        stages = ", ".join(f"{s} {p.epochs} / {p.batch_size}" for s, p in plans.items())
+        lines.append(f"    {policy}: {stages}")
+    lines.append("sources:")
+    lines += [f"  {key}: {source}" for key, source in protocol.sources.items()]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,30 +301,59 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--data", default="data/metaworld-demo")
     d.add_argument("--episodes", type=int, default=20)
 
+    pr = sub.add_parser("protocols", help="the paper's protocols, or one protocol's values")
+    pr.add_argument("name", nargs="?", choices=sorted(PROTOCOLS))
+
     c = sub.add_parser("collect", help="expert demonstrations")
     c.add_argument("suite", choices=["metaworld"])
-    c.add_argument("--tasks", default="ml45", help="ml45, ml45-test, mt50 or a,b,c")
+    _add_protocol_arg(c)
+    c.add_argument("--tasks", help="ml45 (default), ml45-test, mt50 or a,b,c")
     c.add_argument("--out", default="data/metaworld")
-    c.add_argument("--demos", type=int, default=100, help="demos per task")
-    c.add_argument("--noise", type=float, default=0.2, help="std of the Gaussian action noise")
+    c.add_argument("--demos", type=int, help="demos per task (default 100)")
+    c.add_argument("--noise", type=float, help="std of the Gaussian action noise (default 0.2)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument(
-        "--obs-keys", default="obs_gt,robot_state", help="also <camera>_rgb, e.g. corner2_rgb"
+        "--obs-keys", help="default obs_gt,robot_state; also <camera>_rgb, e.g. corner4_rgb"
     )
-    c.add_argument("--image-size", type=int, default=128)
-    c.add_argument("--all-episodes", action="store_true", help="keep failed episodes too")
+    c.add_argument("--image-size", type=int, help="default 128")
+    c.add_argument(
+        "--all-episodes",
+        action="store_const",
+        const=True,
+        help="keep failed episodes too (the authors' protocols do)",
+    )
+    c.add_argument(
+        "--successful-only",
+        dest="all_episodes",
+        action="store_const",
+        const=False,
+        help="keep only successful episodes (the default without a protocol)",
+    )
     c.add_argument("--workers", type=int, default=2)
 
     t = sub.add_parser("train", help="train a policy, every stage in order")
     _add_train_args(t)
     t.add_argument("--policy", default="quest", choices=sorted(POLICIES))
-    t.add_argument("--preset", default="small", choices=["small", "paper"])
+    t.add_argument("--preset", choices=["small", "paper"], help="default small")
 
     f = sub.add_parser("finetune", help="few-shot fine-tuning of a trained run")
     f.add_argument("--from", dest="from_run", required=True, help="the pretrained run folder")
     _add_train_args(f)
+    f.add_argument(
+        "--decoder-loss-weight",
+        type=float,
+        help="QueST: weight of the decoder's L1 on decoded sampled tokens (0: NLL only)",
+    )
+    f.add_argument(
+        "--freeze-decoder",
+        dest="finetune_decoder",
+        action="store_const",
+        const=False,
+        help="QueST: fine-tune the prior only (the paper's few-shot ablation)",
+    )
 
     e = sub.add_parser("eval", help="evaluate trained runs on MetaWorld")
+    _add_protocol_arg(e)
     e.add_argument(
         "--run",
         "--run-dir",
@@ -194,8 +366,16 @@ def main(argv: list[str] | None = None) -> int:
     _add_eval_args(e)
     e.add_argument(
         "--best-checkpoint",
-        action="store_true",
+        action="store_const",
+        const=True,
         help="evaluate every checkpoint of the last stage and report the best",
+    )
+    e.add_argument(
+        "--final-checkpoint",
+        dest="best_checkpoint",
+        action="store_const",
+        const=False,
+        help="evaluate the trained policy only (the default without a protocol)",
     )
 
     m = sub.add_parser(
@@ -203,11 +383,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     _add_train_args(m)
     m.add_argument("--policies", default=",".join(POLICIES), help="comma-separated")
-    m.add_argument("--preset", default="small", choices=["small", "paper"])
+    m.add_argument("--preset", choices=["small", "paper"], help="default small")
     _add_eval_args(m, seed_option="--eval-seed")
     m.add_argument("--latency-repeats", type=int, default=50, help="timed batch-1 chunks")
 
     args = parser.parse_args(argv)
+    if args.command == "protocols":
+        print(_protocols_text(args.name))
+        return 0
     # Imported here so that `skillquest --help` stays instant.
     from skillquest import pipeline
     from skillquest.data.collect import CollectConfig, collect
@@ -223,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
             info = pipeline.demo(args.out, args.data, episodes=args.episodes)
             say(results_table([info]))
         elif args.command == "collect":
+            args = _apply_protocol(args, "collect", COLLECT_DEFAULTS)
             files = collect(
                 CollectConfig(
                     tasks=tuple(task_set(args.tasks)),
@@ -237,27 +421,41 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
             say(f"{len(files)} task files in {args.out}")
-        elif args.command in ("train", "finetune"):
-            run = _run_config(args)
-            if args.command == "train":
-                stages = _stage_configs(args, POLICIES[args.policy][0].training_stages)
-                run = replace(run, policy=args.policy, preset=args.preset, stages=stages)
-                pipeline.train(run, args.run, args.resume)
-            else:
-                stages = _stage_configs(args, ("finetune",))
-                run = replace(run, finetune_from=args.from_run, stages=stages)
-                pipeline.finetune(run, args.run, args.resume)
+        elif args.command == "train":
+            args = _apply_protocol(args, "train", NEW_POLICY_DEFAULTS, args.policy)
+            stages = _stage_configs(args, POLICIES[args.policy][0].training_stages)
+            run = replace(_run_config(args), policy=args.policy, preset=args.preset, stages=stages)
+            pipeline.train(run, args.run, args.resume)
+            say(f"policy saved to {Path(args.run) / 'policy'}")
+        elif args.command == "finetune":
+            policy = pipeline.load_run_config(args.from_run).policy
+            defaults = {**TRAIN_DEFAULTS, "decoder_loss_weight": None}
+            args = _apply_protocol(args, "finetune", defaults, policy)
+            stages = _stage_configs(args, (POLICIES[policy][0].finetune_stage,))
+            run = replace(
+                _run_config(args),
+                finetune_from=args.from_run,
+                stages=stages,
+                decoder_loss_weight=args.decoder_loss_weight,
+                finetune_decoder=args.finetune_decoder,
+            )
+            pipeline.finetune(run, args.run, args.resume)
             say(f"policy saved to {Path(args.run) / 'policy'}")
         elif args.command == "eval":
-            config = _eval_config(args)
-            evaluate = (
-                pipeline.evaluate_checkpoints if args.best_checkpoint else pipeline.evaluate_run
-            )
             infos = []
             for r in args.run:
-                suite = pipeline.load_run_config(r).suite
-                tasks = pipeline.resolve_tasks(suite, args.tasks) if args.tasks else None
-                infos.append(evaluate(r, config, tasks))
+                saved = pipeline.load_run_config(r)
+                # A run started from a protocol is evaluated as that protocol says.
+                run_args = argparse.Namespace(**vars(args))
+                run_args.protocol = args.protocol or saved.protocol
+                run_args = _apply_protocol(run_args, "eval", EVAL_DEFAULTS)
+                evaluate = (
+                    pipeline.evaluate_checkpoints
+                    if run_args.best_checkpoint
+                    else pipeline.evaluate_run
+                )
+                tasks = pipeline.resolve_tasks(saved.suite, args.tasks) if args.tasks else None
+                infos.append(evaluate(r, _eval_config(run_args), tasks))
             say(results_table(infos))
             say(
                 json.dumps(
@@ -270,15 +468,16 @@ def main(argv: list[str] | None = None) -> int:
             if unknown:
                 raise ValueError(f"unknown policies {unknown}; choose from {sorted(POLICIES)}")
             known = tuple(s for n in names for s in POLICIES[n][0].training_stages)
-            runs = {
-                name: replace(
-                    _run_config(args),
+            runs = {}
+            for name in names:
+                own = _apply_protocol(args, "compare", NEW_POLICY_DEFAULTS, name)
+                runs[name] = replace(
+                    _run_config(own),
                     policy=name,
-                    preset=args.preset,
-                    stages=_stage_configs(args, POLICIES[name][0].training_stages, known),
+                    preset=own.preset,
+                    stages=_stage_configs(own, POLICIES[name][0].training_stages, known),
                 )
-                for name in names
-            }
+            args = _apply_protocol(args, "eval", EVAL_DEFAULTS)
             summary = pipeline.compare(
                 runs, args.run, _eval_config(args), args.resume, args.latency_repeats
             )

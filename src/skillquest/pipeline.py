@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -55,6 +56,14 @@ class RunConfig:
     # LIBERO: the task is given by its instruction, embedded by a frozen text encoder.
     text_encoder: str = "clip"  # clip | hash (skillquest.data.language)
     text_model: str = CLIP_MODEL  # for clip: a hub id or a local folder
+    # Few-shot (QueST): the decoder-loss weight and whether the decoder is fine-tuned at all;
+    # None keeps the pretrained policy's values.
+    decoder_loss_weight: float | None = None
+    finetune_decoder: bool | None = None
+    # The named protocol (skillquest.protocols) the run started from, and the options given
+    # explicitly that differ from it.
+    protocol: str | None = None
+    overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.suite != "metaworld" and self.suite not in lb.SUITES:
@@ -221,6 +230,12 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
         text_model=pretrained.text_model,
         stages={policy.finetune_stage: next(iter(run.stages.values()))},
     )
+    for name in ("decoder_loss_weight", "finetune_decoder"):
+        value = getattr(run, name)
+        if value is not None:
+            if not hasattr(policy.config, name):
+                raise ValueError(f"{name} is a QueST setting; {run.policy} has no {name}")
+            setattr(policy.config, name, value)  # saved with the fine-tuned policy
     start_run(run, run_dir, resume)
     dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
     _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)

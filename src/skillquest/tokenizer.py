@@ -134,8 +134,15 @@ class SkillTokenizer(PretrainedMixin, nn.Module):
         self.register_buffer(
             "token_positions", sinusoidal_positions(c.num_tokens, c.encoder_dim), False
         )
+        # No LayerNorm between the encoder and FSQ, as the authors' nn.TransformerEncoder:
+        # FSQ's own projection and tanh bound set the scale of the latents.
         self.encoder = Transformer(
-            c.encoder_dim, c.encoder_layers, c.encoder_heads, c.attn_dropout, c.causal_encoder
+            c.encoder_dim,
+            c.encoder_layers,
+            c.encoder_heads,
+            c.attn_dropout,
+            c.causal_encoder,
+            final_norm=False,
         )
         self.quantizer: FSQ | VectorQuantize
         if c.quantizer == "fsq":

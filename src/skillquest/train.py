@@ -36,6 +36,7 @@ from accelerate import Accelerator, PartialState
 from accelerate.utils import gather_object, send_to_device
 from tqdm import tqdm
 
+from skillquest.data.augmentation import ImageAugmentation, camera_keys
 from skillquest.data.dataset import DemoDataset
 from skillquest.policies.base import Policy, select_rows
 from skillquest.serialization import atomic_write_text
@@ -61,6 +62,9 @@ class TrainConfig:
     num_checkpoints: int | None = None
     mixed_precision: str = "no"  # no | bf16 | fp16 (fp16 with loss scaling; GPUs)
     gradient_accumulation: int = 1  # micro-batches per optimizer step and process
+    # Colour jitter + random shift of camera observations (skillquest.data.augmentation);
+    # no effect on policies without cameras.
+    augmentation: bool = True
 
 
 def _cpu_only() -> bool:
@@ -151,6 +155,8 @@ class Trainer:
         dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(config.mixed_precision)
         self.autocast = (lambda: torch.autocast(device, dtype=dtype)) if dtype else nullcontext
         self.scaler = torch.amp.GradScaler(device) if config.mixed_precision == "fp16" else None
+        cameras = camera_keys(policy.config.obs_shapes)
+        self.augmentation = ImageAugmentation(cameras) if cameras and config.augmentation else None
         self.step = 0
         self.elapsed_s = 0.0  # training time over all sessions of this run, resumes included
 
@@ -278,7 +284,10 @@ class Trainer:
             while self.step < c.steps:
                 index = batch_indices(len(self.dataset), c.batch_size, c.seed, self.step)
                 mine = index[acc.process_index :: acc.num_processes]  # this process's share
-                metrics = self.train_step(self.dataset.batch(mine))
+                batch = self.dataset.batch(mine)
+                if self.augmentation is not None:  # training batches only, never evaluation
+                    batch = self.augmentation(send_to_device(batch, acc.device))
+                metrics = self.train_step(batch)
                 self.step += 1
                 self.elapsed_s = before + time.perf_counter() - start
                 bar.update(1)

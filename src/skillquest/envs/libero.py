@@ -29,7 +29,9 @@ SUITES = ("libero_90", "libero_10", "libero_spatial", "libero_object", "libero_g
 ACTION_DIM = 7
 MAX_EPISODE_STEPS = 600  # the reference evaluation's limit
 SETTLE_STEPS = 5  # zero actions after setting an initial state, as the reference does
-FEWSHOT_DEMOS = (1, 5, 10, 20, 45)  # the authors' 5-shot subset of each task's demos
+# The authors' 5-shot subset of each task's 50 demos: np.linspace(0, 49, 5, dtype=int)
+# (quest/utils/libero_utils.py).
+FEWSHOT_DEMOS = (0, 12, 24, 36, 49)
 CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
 LOWDIM = {
     "joint_states": ("robot0_joint_pos", 7),

@@ -167,7 +167,8 @@ class TransformerBlock(nn.Module):
 
 
 class Transformer(nn.Module):
-    """A stack of `TransformerBlock`s followed by a final LayerNorm."""
+    """A stack of `TransformerBlock`s, followed by a final LayerNorm unless `final_norm` is
+    off."""
 
     def __init__(
         self,
@@ -177,13 +178,14 @@ class Transformer(nn.Module):
         dropout: float,
         causal: bool,
         cross_attention: bool = False,
+        final_norm: bool = True,
     ) -> None:
         super().__init__()
         self.causal = causal
         self.blocks = nn.ModuleList(
             TransformerBlock(dim, heads, dropout, cross_attention) for _ in range(layers)
         )
-        self.norm = nn.LayerNorm(dim)
+        self.norm: nn.Module = nn.LayerNorm(dim) if final_norm else nn.Identity()
 
     def new_cache(self, capacity: int) -> KVCache:
         return KVCache(len(self.blocks), capacity)

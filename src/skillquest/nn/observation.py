@@ -60,7 +60,10 @@ class SpatialSoftmax(nn.Module):
 
     def __init__(self, in_channels: int, height: int, width: int, num_keypoints: int) -> None:
         super().__init__()
-        self.keypoints = nn.Conv2d(in_channels, num_keypoints, 1)
+        # As the authors': the channels are the heat maps when there are as many keypoints.
+        self.keypoints: nn.Module = nn.Identity()
+        if num_keypoints != in_channels:
+            self.keypoints = nn.Conv2d(in_channels, num_keypoints, 1)
         ys, xs = torch.meshgrid(
             torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij"
         )
