@@ -80,6 +80,9 @@ def test_the_trainer_augments_training_batches_only(tmp_path):
         def __len__(self):
             return 8
 
+        def fingerprint(self):
+            return "images"
+
         def batch(self, index):
             torch.manual_seed(0)
             from conftest import batch_for

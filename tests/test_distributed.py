@@ -48,7 +48,7 @@ SCRIPT = textwrap.dedent(
             (out / stage).mkdir(parents=True, exist_ok=True)
             safetensors.torch.save_model(policy, str(out / stage / "initial.safetensors"))
         config = TrainConfig(steps=3, batch_size=8, lr=1e-3, log_every=1, checkpoint_every=1,
-                             gradient_accumulation=accumulation)
+                             gradient_accumulation=accumulation, mixed_precision="no")
         trainer = Trainer(policy, ds, config, out / stage)
         if mode == "die" and stage == "prior":
             step = trainer.train_step

@@ -349,3 +349,82 @@ def test_comparison_table_refuses_runs_on_other_tasks():
     assert "| reach | 100.0 | 100.0 |" in comparison_table({"x": a, "y": a})
     with pytest.raises(ValueError, match="other tasks"):
         comparison_table({"x": a, "y": b})
+
+
+def _tiny_prior_stage(files):
+    config = quest_config(
+        "paper", 4, {"obs_gt": (39,)}, num_tasks=50, tokenizer=TINY_TOKENIZER, **TINY_PRIOR
+    )
+    policy = QuestPolicy(config)
+    dataset = DemoDataset(files, ("obs_gt",), task_ids(), sequence_length=32)
+    policy.set_obs_stats(dataset.obs_stats())
+    policy.set_stage("prior")
+    return policy, dataset
+
+
+def test_prior_targets_are_cached_once_and_rebuilt_when_the_tokenizer_changes(demos, tmp_path):
+    _, files = demos
+    policy, dataset = _tiny_prior_stage(files)
+    trainer = Trainer(policy, dataset, TrainConfig(steps=1, batch_size=8), tmp_path / "prior")
+    all_actions = dataset.batch(torch.arange(len(dataset)))["actions"]
+    targets = trainer.frozen_targets(chunk=7)["target_tokens"]
+    assert targets.shape == (len(dataset), 8)
+    assert torch.equal(targets, policy.target_tokens(all_actions))
+    cache = tmp_path / "prior" / "targets.safetensors"
+    written = cache.stat().st_mtime_ns
+    assert torch.equal(trainer.frozen_targets()["target_tokens"], targets)
+    assert cache.stat().st_mtime_ns == written  # read back, not recomputed
+    with torch.no_grad():
+        policy.tokenizer.action_head.weight.add_(1.0)  # the decoder: still valid
+    trainer.frozen_targets()
+    assert cache.stat().st_mtime_ns == written
+    with torch.no_grad():
+        policy.tokenizer.action_proj.weight.mul_(-1.0)  # the encoder: other tokens
+    rebuilt = trainer.frozen_targets()["target_tokens"]
+    assert not torch.equal(rebuilt, targets)
+    assert torch.equal(rebuilt, policy.target_tokens(all_actions))
+
+
+def test_cached_prior_targets_train_the_same_weights_as_per_step_ones(demos, tmp_path):
+    _, files = demos
+    results = []
+    for cached in (True, False):
+        torch.manual_seed(0)
+        policy, dataset = _tiny_prior_stage(files)
+        if not cached:
+            policy.frozen_targets_fingerprint = lambda: None
+        config = TrainConfig(steps=3, batch_size=8, mixed_precision="no")
+        Trainer(policy, dataset, config, tmp_path / str(cached)).run()
+        results.append(policy.state_dict())
+    assert (tmp_path / "True" / "targets.safetensors").exists()
+    assert not (tmp_path / "False" / "targets.safetensors").exists()
+    for name, value in results[0].items():
+        torch.testing.assert_close(value, results[1][name], rtol=0, atol=0, msg=name)
+
+
+def test_auto_precision_is_bf16_only_where_the_hardware_has_it(monkeypatch):
+    import skillquest.train as train
+
+    monkeypatch.setattr(train, "cpu_has_fast_bf16", lambda: True)
+    assert train.resolve_precision("auto", "cpu") == "bf16"
+    monkeypatch.setattr(train, "cpu_has_fast_bf16", lambda: False)
+    assert train.resolve_precision("auto", "cpu") == "no"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    assert train.resolve_precision("auto", "cuda") == "bf16"
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)
+    assert train.resolve_precision("auto", "cuda") == "no"
+    assert train.resolve_precision("no", "cuda") == "no"
+    assert train.resolve_precision("fp16", "cpu") == "fp16"
+    with pytest.raises(ValueError, match="mixed_precision must be auto"):
+        train.resolve_precision("fp8", "cpu")
+
+
+def test_the_resolved_precision_is_saved_with_the_stage(demos, tmp_path, monkeypatch):
+    import skillquest.train as train
+
+    monkeypatch.setattr(train, "cpu_has_fast_bf16", lambda: False)
+    _, files = demos
+    policy, dataset = _tiny_prior_stage(files)
+    Trainer(policy, dataset, TrainConfig(steps=1, batch_size=4), tmp_path / "prior").run()
+    saved = json.loads((tmp_path / "prior" / "train_config.json").read_text())
+    assert saved["mixed_precision"] == "no"

@@ -108,7 +108,12 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
         help="train on camera images without colour jitter and random shifts",
     )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
-    p.add_argument("--mixed-precision", default="no", choices=["no", "bf16", "fp16"])
+    p.add_argument(
+        "--mixed-precision",
+        default="auto",
+        choices=["auto", "no", "bf16", "fp16"],
+        help="auto (default): bf16 on CPUs with AMX/AVX-512-bf16 and GPUs with bf16, else fp32",
+    )
     p.add_argument(
         "--gradient-accumulation", type=int, default=1, help="micro-batches per step and process"
     )

@@ -20,6 +20,7 @@ gradient accumulation splits each process's share into micro-batches.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -60,7 +61,9 @@ class TrainConfig:
     # Instead: this many evenly spaced checkpoints, all kept (the paper's few-shot reporting
     # takes the best of 10).
     num_checkpoints: int | None = None
-    mixed_precision: str = "no"  # no | bf16 | fp16 (fp16 with loss scaling; GPUs)
+    # auto: bf16 autocast where the hardware runs it fast (CPUs with AMX or AVX-512 bf16, GPUs
+    # with bf16), fp32 elsewhere | no | bf16 | fp16 (fp16 with loss scaling; GPUs)
+    mixed_precision: str = "auto"
     gradient_accumulation: int = 1  # micro-batches per optimizer step and process
     # Colour jitter + random shift of camera observations (skillquest.data.augmentation);
     # no effect on policies without cameras.
@@ -70,6 +73,29 @@ class TrainConfig:
 def _cpu_only() -> bool:
     """Machines without an accelerator train on the CPU, over gloo when distributed."""
     return not torch.accelerator.is_available()
+
+
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices in hardware (AMX or AVX-512 bf16)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "").split()
+    except OSError:  # not Linux: no way to tell, stay exact
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(setting: str, device: str) -> str:
+    """`auto` → bf16 where the device computes in bf16 fast, else no (fp32)."""
+    if setting not in ("auto", "no", "bf16", "fp16"):
+        raise ValueError(f"mixed_precision must be auto, no, bf16 or fp16, got {setting!r}")
+    if setting != "auto":
+        return setting
+    if device == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "no"
+    if device == "cpu":
+        return "bf16" if cpu_has_fast_bf16() else "no"
+    return "no"
 
 
 def process_state() -> PartialState:
@@ -112,10 +138,8 @@ class Trainer:
         accelerator: Accelerator | None = None,
     ) -> None:
         self.accelerator = accelerator or Accelerator(cpu=_cpu_only())
-        if config.mixed_precision not in ("no", "bf16", "fp16"):
-            raise ValueError(
-                f"mixed_precision must be no, bf16 or fp16, got {config.mixed_precision!r}"
-            )
+        device = self.accelerator.device.type
+        config = replace(config, mixed_precision=resolve_precision(config.mixed_precision, device))
         shares = self.accelerator.num_processes * config.gradient_accumulation
         if config.batch_size % shares:
             raise ValueError(
@@ -151,10 +175,10 @@ class Trainer:
         # Accelerate places the model and wraps it in DDP; mixed precision is autocast here
         # (Accelerate's setting is process-global, and stages may differ).
         self.model = self.accelerator.prepare_model(policy)
-        device = self.accelerator.device.type
         dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(config.mixed_precision)
         self.autocast = (lambda: torch.autocast(device, dtype=dtype)) if dtype else nullcontext
         self.scaler = torch.amp.GradScaler(device) if config.mixed_precision == "fp16" else None
+        self.targets: dict[str, torch.Tensor] = {}  # per window, from frozen weights
         cameras = camera_keys(policy.config.obs_shapes)
         self.augmentation = ImageAugmentation(cameras) if cameras and config.augmentation else None
         self.step = 0
@@ -218,6 +242,40 @@ class Trainer:
         self.step = state["step"]
         self.elapsed_s = state["elapsed_s"]
 
+    # ---- targets of frozen weights -------------------------------------------------------
+    def frozen_targets(self, chunk: int = 1024) -> dict[str, torch.Tensor]:
+        """The policy's `frozen_targets` for every window of the dataset, computed once and
+        cached in the stage folder (targets.safetensors), recomputed when the frozen weights
+        or the data differ from those they were computed with."""
+        import safetensors.torch
+
+        weights = self.policy.frozen_targets_fingerprint()
+        if weights is None:
+            return {}
+        key = hashlib.sha256(f"{weights}:{self.dataset.fingerprint()}".encode()).hexdigest()
+        path = self.dir / "targets.safetensors"
+        acc = self.accelerator
+        with acc.main_process_first():  # the main process computes, the others read
+            if path.exists():
+                with safetensors.safe_open(str(path), "pt") as f:
+                    if (f.metadata() or {}).get("key") == key:
+                        return {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+            parts: dict[str, list[torch.Tensor]] = {}
+            rows = torch.arange(len(self.dataset))
+            bar = tqdm(rows.split(chunk), desc="prior targets", disable=not acc.is_main_process)
+            with torch.no_grad():
+                for index in bar:
+                    batch = send_to_device(self.dataset.batch(index), acc.device)
+                    for k, v in self.policy.frozen_targets(batch).items():
+                        parts.setdefault(k, []).append(v.cpu())
+            targets = {k: torch.cat(v) for k, v in parts.items()}
+            if acc.is_main_process:
+                self.dir.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(path.name + ".tmp")
+                safetensors.torch.save_file(targets, str(tmp), metadata={"key": key})
+                os.replace(tmp, path)
+        return targets
+
     # ---- loop ----------------------------------------------------------------------------
     def train_step(self, batch: dict) -> dict[str, float]:
         """One optimizer step on this process's share of the global batch, in micro-batches."""
@@ -273,6 +331,9 @@ class Trainer:
             self.load_checkpoint(latest)
         else:
             torch.manual_seed(c.seed + acc.process_index)
+        if main:
+            print(f"{self.dir.name}: mixed precision {c.mixed_precision} on {acc.device.type}")
+        self.targets = self.frozen_targets()
         writer = _tensorboard(self.dir) if main else None
         log = open(self.dir / "metrics.jsonl", "a") if main else nullcontext()  # noqa: SIM115
         self.model.train()
@@ -285,6 +346,7 @@ class Trainer:
                 index = batch_indices(len(self.dataset), c.batch_size, c.seed, self.step)
                 mine = index[acc.process_index :: acc.num_processes]  # this process's share
                 batch = self.dataset.batch(mine)
+                batch.update({k: v[mine] for k, v in self.targets.items()})
                 if self.augmentation is not None:  # training batches only, never evaluation
                     batch = self.augmentation(send_to_device(batch, acc.device))
                 metrics = self.train_step(batch)

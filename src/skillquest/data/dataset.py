@@ -11,6 +11,7 @@ here; the instruction of a task comes from the benchmark, as in the reference co
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -112,6 +113,13 @@ class DemoDataset:
         if self.task_embs is not None:
             batch["task_emb"] = self.task_embs[batch["task_id"]]
         return batch
+
+    def fingerprint(self) -> str:
+        """A digest of what the windows' actions are made of (actions, episode bounds, T)."""
+        digest = hashlib.sha256(str(self.sequence_length).encode())
+        for tensor in (self.actions, self.episode_start, self.episode_end):
+            digest.update(tensor.contiguous().view(torch.uint8).numpy())
+        return digest.hexdigest()
 
     def obs_stats(self) -> dict[str, dict[str, Tensor]]:
         """Per-key mean and standard deviation of the low-dimensional observations."""

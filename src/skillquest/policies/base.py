@@ -108,6 +108,16 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         """Normalization statistics of the low-dimensional observations, from the data."""
         self.obs_encoder.set_stats(stats)
 
+    def frozen_targets(self, batch: Batch) -> dict[str, Tensor]:
+        """Training targets of the current stage that only frozen weights compute (QueST's
+        skill tokens for the prior): the trainer computes them once for every window and
+        passes them in each batch under the same keys. None by default."""
+        return {}
+
+    def frozen_targets_fingerprint(self) -> str | None:
+        """A digest of the weights `frozen_targets` depends on; None: no such targets."""
+        return None
+
     def after_optimizer_step(self) -> None:
         """Called by the trainer after every optimizer step (e.g. to update an EMA)."""
 

@@ -3,6 +3,8 @@ execution, behind the interface every policy here shares."""
 
 from __future__ import annotations
 
+import hashlib
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -89,6 +91,23 @@ class QuestPolicy(Policy):
         with torch.no_grad(), eval_mode(self.tokenizer):
             return self.tokenizer.encode(actions)
 
+    def frozen_targets(self, batch: Batch) -> dict[str, Tensor]:
+        if self.config.stage == "tokenizer":
+            return {}
+        return {"target_tokens": self.target_tokens(batch["actions"])}
+
+    def frozen_targets_fingerprint(self) -> str | None:
+        """The encoder's weights (frozen in the prior and few-shot stages): its tokens are
+        the prior's targets."""
+        if self.config.stage == "tokenizer":
+            return None
+        digest = hashlib.sha256()
+        for name, tensor in self.tokenizer.state_dict().items():
+            if not name.startswith(("code_proj", "decoder", "action_head", "queries")):
+                digest.update(name.encode())
+                digest.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy())
+        return digest.hexdigest()
+
     # ---- training ------------------------------------------------------------------------
     def forward(self, batch: Batch) -> tuple[Tensor, dict[str, float]]:
         actions = batch["actions"]
@@ -100,7 +119,7 @@ class QuestPolicy(Policy):
             )
             return out.loss, out.metrics
 
-        tokens = self.target_tokens(actions)
+        tokens = batch["target_tokens"] if "target_tokens" in batch else self.target_tokens(actions)
         obs_emb = self.encode_obs(batch)
         logits = self.prior(self.context(obs_emb, batch), tokens)
         nll = self.prior.nll(logits, tokens)
