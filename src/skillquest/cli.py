@@ -58,6 +58,42 @@ COLLECT_DEFAULTS: dict[str, Any] = {
 }
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _nonnegative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
+    return value
+
+
+def _per_stage(text: str) -> str:
+    """N, or STAGE=N,STAGE=N with every N a positive integer (stage names are checked
+    against the policy later)."""
+    for part in text.split(","):
+        _positive_int(part.partition("=")[2] if "=" in part else part)
+    return text
+
+
 def _add_protocol_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--protocol",
@@ -81,8 +117,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--obs-keys", help="comma-separated (default obs_gt; finetune: the pretrained run's)"
     )
-    p.add_argument("--image-size", type=int, help="of camera observations (default 128)")
-    p.add_argument("--demos", type=int, help="demos per task (default: all)")
+    p.add_argument("--image-size", type=_positive_int, help="of camera images (default 128)")
+    p.add_argument("--demos", type=_positive_int, help="demos per task (default: all)")
     p.add_argument(
         "--demo-indices",
         help="or these demos: i,j,k, or 5shot for the authors' LIBERO subset (0,12,24,36,49)",
@@ -90,16 +126,18 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--text-encoder", default="clip", help="LIBERO instructions: clip or hash")
     p.add_argument("--text-model", default=CLIP_MODEL, help="clip: a hub id or a local folder")
     length = "N for every stage, or STAGE=N,STAGE=N (QueST: tokenizer, prior)"
-    p.add_argument("--steps", help=f"optimizer steps: {length}")
-    p.add_argument("--epochs", help=f"passes over the data: {length}")
-    p.add_argument("--batch-size", help="N, or STAGE=N,... (default 128)")
-    p.add_argument("--lr", type=float, help="peak learning rate (default 1e-4)")
-    p.add_argument("--weight-decay", type=float, help="AdamW (default 1e-4)")
-    p.add_argument("--warmup-steps", type=int, help="linear learning-rate warmup (default 0)")
-    p.add_argument("--grad-clip", type=float, help="gradient-norm clip (default 100)")
+    p.add_argument("--steps", type=_per_stage, help=f"optimizer steps: {length}")
+    p.add_argument("--epochs", type=_per_stage, help=f"passes over the data: {length}")
+    p.add_argument("--batch-size", type=_per_stage, help="N, or STAGE=N,... (default 128)")
+    p.add_argument("--lr", type=_positive_float, help="peak learning rate (default 1e-4)")
+    p.add_argument("--weight-decay", type=_nonnegative_float, help="AdamW (default 1e-4)")
+    p.add_argument("--warmup-steps", type=_count, help="linear learning-rate warmup (default 0)")
+    p.add_argument("--grad-clip", type=_positive_float, help="gradient-norm clip (default 100)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--checkpoint-every", type=int, default=1000)
-    p.add_argument("--num-checkpoints", type=int, help="evenly spaced checkpoints, all kept")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=1000)
+    p.add_argument(
+        "--num-checkpoints", type=_positive_int, help="evenly spaced checkpoints, all kept"
+    )
     p.add_argument(
         "--no-augmentation",
         dest="augmentation",
@@ -115,7 +153,10 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
         help="auto (default): bf16 on CPUs with AMX/AVX-512-bf16 and GPUs with bf16, else fp32",
     )
     p.add_argument(
-        "--gradient-accumulation", type=int, default=1, help="micro-batches per step and process"
+        "--gradient-accumulation",
+        type=_positive_int,
+        default=1,
+        help="micro-batches per step and process",
     )
 
 
@@ -235,11 +276,13 @@ def _apply_protocol(
 
 
 def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> None:
-    p.add_argument("--episodes", type=int, help="per task (default 50)")
+    p.add_argument("--episodes", type=_positive_int, help="per task (default 50)")
     p.add_argument(seed_option, dest="eval_seed", type=int, default=1, help="evaluation seed")
-    p.add_argument("--envs-per-task", type=int, default=10)
-    p.add_argument("--max-envs", type=int, default=50, help="envs alive at once, all tasks")
-    p.add_argument("--videos", type=int, default=0, help="mp4s per task (camera policies)")
+    p.add_argument("--envs-per-task", type=_positive_int, default=10)
+    p.add_argument(
+        "--max-envs", type=_positive_int, default=50, help="envs alive at once, all tasks"
+    )
+    p.add_argument("--videos", type=_count, default=0, help="mp4s per task (camera policies)")
 
 
 def _eval_config(args: argparse.Namespace) -> EvalConfig:
@@ -304,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     d = sub.add_parser("demo", help="collect → train → eval on a few MetaWorld tasks (CPU)")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--data", default="data/metaworld-demo")
-    d.add_argument("--episodes", type=int, default=20)
+    d.add_argument("--episodes", type=_positive_int, default=20)
 
     pr = sub.add_parser("protocols", help="the paper's protocols, or one protocol's values")
     pr.add_argument("name", nargs="?", choices=sorted(PROTOCOLS))
@@ -314,13 +357,15 @@ def main(argv: list[str] | None = None) -> int:
     _add_protocol_arg(c)
     c.add_argument("--tasks", help="ml45 (default), ml45-test, mt50 or a,b,c")
     c.add_argument("--out", default="data/metaworld")
-    c.add_argument("--demos", type=int, help="demos per task (default 100)")
-    c.add_argument("--noise", type=float, help="std of the Gaussian action noise (default 0.2)")
+    c.add_argument("--demos", type=_positive_int, help="demos per task (default 100)")
+    c.add_argument(
+        "--noise", type=_nonnegative_float, help="std of the Gaussian action noise (default 0.2)"
+    )
     c.add_argument("--seed", type=int, default=0)
     c.add_argument(
         "--obs-keys", help="default obs_gt,robot_state; also <camera>_rgb, e.g. corner4_rgb"
     )
-    c.add_argument("--image-size", type=int, help="default 128")
+    c.add_argument("--image-size", type=_positive_int, help="default 128")
     c.add_argument(
         "--all-episodes",
         action="store_const",
@@ -334,7 +379,7 @@ def main(argv: list[str] | None = None) -> int:
         const=False,
         help="keep only successful episodes (the default without a protocol)",
     )
-    c.add_argument("--workers", type=int, default=2)
+    c.add_argument("--workers", type=_positive_int, default=2)
 
     t = sub.add_parser("train", help="train a policy, every stage in order")
     _add_train_args(t)
@@ -346,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     _add_train_args(f)
     f.add_argument(
         "--decoder-loss-weight",
-        type=float,
+        type=_nonnegative_float,
         help="QueST: weight of the decoder's L1 on decoded sampled tokens (0: NLL only)",
     )
     f.add_argument(
@@ -390,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--policies", default=",".join(POLICIES), help="comma-separated")
     m.add_argument("--preset", choices=["small", "paper"], help="default small")
     _add_eval_args(m, seed_option="--eval-seed")
-    m.add_argument("--latency-repeats", type=int, default=50, help="timed batch-1 chunks")
+    m.add_argument("--latency-repeats", type=_positive_int, default=50, help="timed batch-1 chunks")
 
     args = parser.parse_args(argv)
     if args.command == "protocols":

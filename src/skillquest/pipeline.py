@@ -36,7 +36,7 @@ from skillquest.evaluate import (
     write_report,
 )
 from skillquest.policies import Policy, load_policy, make_policy
-from skillquest.serialization import atomic_write_text, config_from_dict
+from skillquest.serialization import atomic_write_text, config_from_dict, read_json
 from skillquest.train import TrainConfig, Trainer, process_state
 
 
@@ -142,13 +142,14 @@ def start_run(run: RunConfig, run_dir: Path, resume: bool) -> None:
                 "run folder"
             )
         saved = load_run_config(run_dir)
-        changed = [
-            f.name for f in fields(RunConfig) if getattr(saved, f.name) != getattr(run, f.name)
-        ]
+        changed = [f.name for f in fields(RunConfig) if not _same(saved, run, f.name)]
         if changed:
+            diff = "; ".join(
+                f"{name}: {getattr(saved, name)!r} -> {getattr(run, name)!r}" for name in changed
+            )
             raise ValueError(
                 f"{path} was started with other settings ({', '.join(changed)}): resume it "
-                "with those, or choose a new run folder"
+                f"with those, or choose a new run folder. Saved -> given: {diff}"
             )
     state.wait_for_everyone()  # every process has looked before the main one writes
     if state.is_main_process:
@@ -157,11 +158,22 @@ def start_run(run: RunConfig, run_dir: Path, resume: bool) -> None:
     state.wait_for_everyone()
 
 
+def _same(a: RunConfig, b: RunConfig, name: str) -> bool:
+    """Paths compare as the folders they name (./data/ is data)."""
+    x, y = getattr(a, name), getattr(b, name)
+    if name in ("data_dir", "finetune_from") and x is not None and y is not None:
+        return Path(x).resolve() == Path(y).resolve()
+    return x == y
+
+
 def load_run_config(run_dir: str | Path) -> RunConfig:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: {run_dir} is not a skillquest run folder")
-    return config_from_dict(RunConfig, json.loads(path.read_text()))
+    try:
+        return config_from_dict(RunConfig, read_json(path))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: {e}") from e
 
 
 def _run_stage(
@@ -201,6 +213,8 @@ def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDat
         shapes = {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys}
         task = {"num_tasks": len(task_ids())}
         action_dim = mw.ACTION_DIM
+    # The initial weights are a function of the seed, as the batches are.
+    torch.manual_seed(next(iter(run.stages.values())).seed if run.stages else 0)
     policy = make_policy(run.policy, run.preset, action_dim, shapes, **task)
     dataset = load_dataset(run, policy, embs)
     policy.set_obs_stats(dataset.obs_stats())
@@ -381,7 +395,6 @@ def demo(
     episodes: int = 20,
     workers: int = 2,
 ) -> dict:
-    torch.set_num_threads(2)
     collect(
         CollectConfig(
             tasks=tasks,

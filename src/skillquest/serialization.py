@@ -38,7 +38,13 @@ def config_from_dict(cls: type[C], data: dict[str, Any]) -> C:
         raise ValueError(
             f"{cls.__name__}: unknown config field(s) {unknown}; known fields: {sorted(known)}"
         )
-    return cls(**{name: _coerce(hints[name], value) for name, value in data.items()})
+    values = {}
+    for name, value in data.items():
+        try:
+            values[name] = _coerce(hints[name], value)
+        except ValueError as e:
+            raise ValueError(f"{cls.__name__}.{name}: {e}") from e
+    return cls(**values)
 
 
 def _coerce(hint: Any, value: Any) -> Any:
@@ -51,12 +57,23 @@ def _coerce(hint: Any, value: Any) -> Any:
         return _coerce(options[0], value) if len(options) == 1 else value
     if dataclasses.is_dataclass(hint) and isinstance(value, dict):
         return config_from_dict(hint, value)  # type: ignore[arg-type]
-    if origin is tuple and isinstance(value, list | tuple):
+    if origin is tuple:
+        if not isinstance(value, list | tuple):  # "tasks": "reach" would become r, e, a, …
+            raise ValueError(f"expected a list, got {value!r}")
         return tuple(value)
     if origin is dict and isinstance(value, dict):
         _, value_hint = typing.get_args(hint)
         return {k: _coerce(value_hint, v) for k, v in value.items()}
     return value
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """A JSON file's content; a parse error names the file."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); fix or remove it") from e
 
 
 def config_from_preset(
@@ -72,6 +89,13 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+def _umask_mode() -> int:
+    """The mode a plainly created file gets under this process's umask (mkstemp's is 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write a file so that a crash leaves either the old file or the new one, never half."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -79,6 +103,7 @@ def atomic_write_text(path: Path, text: str) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -102,6 +127,7 @@ class PretrainedMixin:
         os.close(fd)
         try:
             safetensors.torch.save_model(module, tmp)
+            os.chmod(tmp, _umask_mode())
             os.replace(tmp, directory / WEIGHTS_NAME)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -114,7 +140,7 @@ class PretrainedMixin:
         path = Path(directory) / CONFIG_NAME
         if not path.is_file():
             raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a saved {cls.__name__}")
-        meta = json.loads(path.read_text())
+        meta = read_json(path)
         if meta.get("model") != cls.__name__:
             raise ValueError(f"{path} holds a {meta.get('model')!r}, not a {cls.__name__}")
         return config_from_dict(cls.config_class, meta["config"])

@@ -6,7 +6,6 @@ the CLI find it by name.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,7 @@ from skillquest.policies.diffusion import DiffusionPolicy, diffusion_config
 from skillquest.policies.quest import QuestPolicy, quest_config
 from skillquest.policies.resnet_t import ResNetTPolicy, resnet_t_config
 from skillquest.policies.vqbet import VQBeTPolicy, vqbet_config
-from skillquest.serialization import CONFIG_NAME
+from skillquest.serialization import CONFIG_NAME, read_json
 
 # name -> (class, config builder: (preset, action_dim, obs_shapes, **fields) -> config)
 POLICIES: dict[str, tuple[type[Policy], Callable[..., Any]]] = {
@@ -43,7 +42,7 @@ def load_policy(directory: str | Path) -> Policy:
     path = Path(directory) / CONFIG_NAME
     if not path.is_file():
         raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a saved policy")
-    model = json.loads(path.read_text()).get("model")
+    model = read_json(path).get("model")
     classes = {cls.__name__: cls for cls, _ in POLICIES.values()}
     if model not in classes:
         raise ValueError(f"{path}: unknown model {model!r}; known: {sorted(classes)}")
