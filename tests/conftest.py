@@ -1,3 +1,5 @@
+import h5py
+import numpy as np
 import pytest
 import torch
 
@@ -81,3 +83,20 @@ def assert_executes_chunks_in_order(policy, batch: dict, steps: int) -> None:
     horizon = policy.execution_horizon
     assert len(calls) == -(-steps // horizon)
     torch.testing.assert_close(torch.stack(actions[:horizon], 1), chunk[:, :horizon])
+
+
+def write_synthetic_demos(folder, tasks, demos: int = 2, steps: int = 40) -> list[str]:
+    """MetaWorld-shaped demos in our layout (4-d actions, 39-d obs_gt), no simulator."""
+    rng = np.random.default_rng(0)
+    files = []
+    for task in tasks:
+        path = folder / f"{task}.hdf5"
+        with h5py.File(path, "w") as f:
+            data = f.create_group("data")
+            data.attrs["task"] = task
+            for i in range(demos):
+                demo = data.create_group(f"demo_{i}")
+                demo["actions"] = rng.uniform(-1, 1, (steps, 4))
+                demo["obs/obs_gt"] = rng.normal(size=(steps, 39))
+        files.append(str(path))
+    return files

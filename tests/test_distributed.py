@@ -10,11 +10,10 @@ import subprocess
 import sys
 import textwrap
 
-import h5py
-import numpy as np
 import pytest
 import safetensors.torch
 import torch
+from conftest import write_synthetic_demos
 
 TASKS = ("reach", "door-open")
 
@@ -70,20 +69,7 @@ SCRIPT = textwrap.dedent(
 @pytest.fixture(scope="module")
 def demo_files(tmp_path_factory):
     """Synthetic demos in our layout (no simulator needed to train)."""
-    folder = tmp_path_factory.mktemp("demos")
-    rng = np.random.default_rng(0)
-    files = []
-    for task in TASKS:
-        path = folder / f"{task}.hdf5"
-        with h5py.File(path, "w") as f:
-            data = f.create_group("data")
-            data.attrs["task"] = task
-            for i in range(2):
-                demo = data.create_group(f"demo_{i}")
-                demo["actions"] = rng.uniform(-1, 1, (40, 4))
-                demo["obs/obs_gt"] = rng.normal(size=(40, 39))
-        files.append(str(path))
-    return files
+    return write_synthetic_demos(tmp_path_factory.mktemp("demos"), TASKS)
 
 
 def launch(out, files, processes: int, accumulation: int = 1, mode: str = "straight") -> int:

@@ -3,10 +3,9 @@
 import os
 import stat
 
-import h5py
-import numpy as np
 import pytest
 import torch
+from conftest import write_synthetic_demos
 
 from skillquest import pipeline
 from skillquest.serialization import atomic_write_text
@@ -15,16 +14,7 @@ from skillquest.train import TrainConfig
 
 @pytest.fixture
 def synthetic_demos(tmp_path):
-    """Demos in our layout without a simulator: enough to train a few steps."""
-    rng = np.random.default_rng(0)
-    for task in ("reach", "door-open"):
-        with h5py.File(tmp_path / f"{task}.hdf5", "w") as f:
-            data = f.create_group("data")
-            data.attrs["task"] = task
-            for i in range(2):
-                demo = data.create_group(f"demo_{i}")
-                demo["actions"] = rng.uniform(-1, 1, (40, 4))
-                demo["obs/obs_gt"] = rng.normal(size=(40, 39))
+    write_synthetic_demos(tmp_path, ("reach", "door-open"))
     return tmp_path
 
 
