@@ -15,7 +15,7 @@ from skillquest.envs import metaworld as mw
 from skillquest.evaluate import EvalConfig, evaluate_metaworld, results_table
 from skillquest.pipeline import task_ids
 from skillquest.policies.quest import QuestPolicy, quest_config
-from skillquest.train import TrainConfig, Trainer, batch_indices
+from skillquest.train import TrainConfig, Trainer, batch_indices, complete_checkpoints
 
 TASKS = ("reach", "button-press-topdown")
 
@@ -173,6 +173,10 @@ def test_resumed_run_ends_with_the_same_weights(demos, tmp_path):
         killed.train_step = dies_at_step_5
         with pytest.raises(Killed):
             killed.run()
+        # What kills leave: a temporary folder, and a step folder emptied while pruning.
+        checkpoints = tmp_path / f"b-{stage}" / "checkpoints"
+        (checkpoints / ".tmp_abc").mkdir()
+        (checkpoints / "step_0000005").mkdir()
         with pytest.raises(FileExistsError, match="resume"):
             Trainer(fresh(stage), ds, config, tmp_path / f"b-{stage}").run()
         torch.manual_seed(123)  # the resumed process starts from another RNG state
@@ -187,8 +191,14 @@ def test_resumed_run_ends_with_the_same_weights(demos, tmp_path):
         b = tmp_path / f"b-{stage}"
         state = torch.load(b / "checkpoints" / "step_0000003" / "training_state.pt")
         rows = [json.loads(x) for x in (b / "metrics.jsonl").open()]
-        assert [r["step"] for r in rows] == [1, 2, 3, 4, 4, 5, 6]
-        assert state["elapsed_s"] > 0 and rows[4]["time_s"] >= round(state["elapsed_s"], 2)
+        assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6]  # the rows past 3 superseded
+        times = [r["time_s"] for r in rows]
+        assert times == sorted(times) and times[3] >= round(state["elapsed_s"], 2) > 0
+        assert not list(checkpoints.glob(".tmp_*"))
+        assert [p.name for p in complete_checkpoints(checkpoints)] == [
+            "step_0000003",
+            "step_0000006",
+        ]
 
 
 @pytest.mark.parametrize("precision", ["bf16", "fp16"])

@@ -37,7 +37,7 @@ from skillquest.evaluate import (
 )
 from skillquest.policies import Policy, load_policy, make_policy
 from skillquest.serialization import atomic_write_text, config_from_dict, read_json
-from skillquest.train import TrainConfig, Trainer, process_state
+from skillquest.train import TrainConfig, Trainer, complete_checkpoints, process_state
 
 
 @dataclass
@@ -293,7 +293,7 @@ def evaluate_checkpoints(
     run_dir = Path(run_dir)
     run = load_run_config(run_dir)
     stage = list(run.stages)[-1]
-    found = sorted((run_dir / stage / "checkpoints").glob("step_*"))
+    found = complete_checkpoints(run_dir / stage / "checkpoints")
     if not found:
         raise FileNotFoundError(f"no checkpoints in {run_dir / stage / 'checkpoints'}")
     infos = {}

@@ -115,6 +115,17 @@ def batch_indices(num_samples: int, batch_size: int, seed: int, step: int) -> to
     return chosen
 
 
+CHECKPOINT_FILES = ("config.json", "model.safetensors", "training_state.pt")
+
+
+def complete_checkpoints(directory: Path) -> list[Path]:
+    """The step_* folders of `directory` that hold every checkpoint file, oldest first."""
+    if not directory.exists():
+        return []
+    found = sorted(directory.glob("step_*"))
+    return [p for p in found if all((p / name).is_file() for name in CHECKPOINT_FILES)]
+
+
 def lr_factor(step: int, config: TrainConfig) -> float:
     if step < config.warmup_steps:
         return (step + 1) / config.warmup_steps
@@ -190,7 +201,7 @@ class Trainer:
         return self.dir / "checkpoints"
 
     def latest_checkpoint(self) -> Path | None:
-        found = sorted(self.checkpoint_dir.glob("step_*")) if self.checkpoint_dir.exists() else []
+        found = complete_checkpoints(self.checkpoint_dir)
         return found[-1] if found else None
 
     def save_checkpoint(self) -> Path:
@@ -223,7 +234,10 @@ class Trainer:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         for old in sorted(self.checkpoint_dir.glob("step_*"))[: -self.config.keep_checkpoints]:
-            shutil.rmtree(old)
+            # Renamed first: a kill while deleting leaves a .tmp_ folder, not half a step_.
+            doomed = self.checkpoint_dir / f".tmp_pruned_{old.name}"
+            os.replace(old, doomed)
+            shutil.rmtree(doomed)
 
     def load_checkpoint(self, path: Path) -> None:
         import safetensors.torch
@@ -241,6 +255,15 @@ class Trainer:
             )
         self.step = state["step"]
         self.elapsed_s = state["elapsed_s"]
+
+    def _truncate_metrics(self, step: int) -> None:
+        """Drop the logged rows past `step`: a resumed run logs them again."""
+        path = self.dir / "metrics.jsonl"
+        if path.exists():
+            rows = path.read_text().splitlines()
+            kept = [r for r in rows if r.strip() and json.loads(r)["step"] <= step]
+            if len(kept) < len(rows):
+                atomic_write_text(path, "".join(r + "\n" for r in kept))
 
     # ---- targets of frozen weights -------------------------------------------------------
     def frozen_targets(self, chunk: int = 1024) -> dict[str, torch.Tensor]:
@@ -327,8 +350,18 @@ class Trainer:
             self.dir.mkdir(parents=True, exist_ok=True)
             text = json.dumps(asdict(c), indent=2) + "\n"
             atomic_write_text(self.dir / "train_config.json", text)
+            # What a killed earlier session left: temporary and incomplete folders.
+            complete = set(complete_checkpoints(self.checkpoint_dir))
+            for leftover in [
+                *self.checkpoint_dir.glob(".tmp_*"),
+                *self.checkpoint_dir.glob("step_*"),
+            ]:
+                if leftover not in complete:
+                    shutil.rmtree(leftover, ignore_errors=True)
         if latest is not None:
             self.load_checkpoint(latest)
+            if main:
+                self._truncate_metrics(self.step)
         else:
             torch.manual_seed(c.seed + acc.process_index)
         if main:
