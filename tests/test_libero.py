@@ -13,6 +13,7 @@ import torch
 
 from skillquest.data import language
 from skillquest.data.dataset import DemoDataset, task_name
+from skillquest.pipeline import latest_eval
 
 TASK = "KITCHEN_SCENE3_turn_on_the_stove"
 INSTRUCTION = "turn on the stove"
@@ -189,7 +190,7 @@ def test_train_and_evaluate_a_real_libero_task_through_the_cli(tmp_path):
     assert json.loads((run / "config.json").read_text())["demo_indices"] == [0, 2]
     assert (run / "task_embs.safetensors").exists()
     cli("eval", "--run", str(run), "--episodes", "1", "--envs-per-task", "1")
-    info = json.loads((run / "eval" / "eval_info.json").read_text())
+    info = latest_eval(run)
     assert info["per_task"][0]["task"] == task and info["overall"]["n_episodes"] == 1
     assert info["per_task"][0]["metrics"]["episode_lengths"] == [600]  # no success by chance
 

@@ -13,7 +13,7 @@ from skillquest.data.collect import CollectConfig, collect
 from skillquest.data.dataset import DemoDataset
 from skillquest.envs import metaworld as mw
 from skillquest.evaluate import EvalConfig, evaluate_metaworld, results_table
-from skillquest.pipeline import task_ids
+from skillquest.pipeline import latest_eval, task_ids
 from skillquest.policies.quest import QuestPolicy, quest_config
 from skillquest.train import TrainConfig, Trainer, batch_indices, complete_checkpoints
 
@@ -296,8 +296,27 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert main(evaluate) == 0
     assert "button-press-topdown" in capsys.readouterr().out
     assert main([*evaluate, "--best-checkpoint"]) == 0
-    info = json.loads((fewshot / "eval" / "eval_info.json").read_text())
+    info = latest_eval(fewshot)
     assert info["best_checkpoint"] in info["checkpoints"] and len(info["checkpoints"]) == 2
+    # Every setting has its folder: nothing overwrites an earlier result.
+    assert main([*evaluate, "--episodes", "2", "--policy-config", "execution_horizon=2"]) == 0
+    folders = sorted(p.name for p in (fewshot / "eval").iterdir() if p.is_dir())
+    assert folders == [
+        "1ep_seed1_envs1x50",
+        "1ep_seed1_envs1x50_best-checkpoint",
+        "2ep_seed1_envs1x50_execution_horizon=2",
+    ]
+    assert latest_eval(fewshot)["overall"]["n_episodes"] == 2
+    assert (
+        json.loads((fewshot / "eval" / folders[0] / "eval_info.json").read_text())["overall"][
+            "n_episodes"
+        ]
+        == 1
+    )
+    assert main([*evaluate, "--policy-config", "execution_horizon=99"]) == 2
+    assert "execution_horizon must be in [1, 32]" in capsys.readouterr().err
+    assert main([*evaluate, "--policy-config", "horizon=2"]) == 2
+    assert "no field(s) ['horizon']" in capsys.readouterr().err
     assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
     bad = ["train", *common, "--tasks", "nope", "--run", str(tmp_path / "x")]
     assert main([*bad, "--steps", "1"]) == 2

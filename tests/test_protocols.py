@@ -6,6 +6,7 @@ import h5py
 import pytest
 
 from skillquest.envs import libero as lb
+from skillquest.pipeline import latest_eval
 from skillquest.protocols import PROTOCOLS, StagePlan, get_protocol
 
 MULTITASK = ("metaworld-ml45", "metaworld-ml45-state", "libero-90", "libero-long")
@@ -140,7 +141,7 @@ def test_cli_protocol_values_overrides_and_few_shot(tmp_path, capsys):
     assert "decoder_l1" not in json.loads(rows[-1])  # weight 0: no decoding in the step
     # The run's protocol decides the report: the best of the evenly spaced checkpoints.
     assert main(["eval", "--run", str(few), "--episodes", "1", "--envs-per-task", "1"]) == 0
-    info = json.loads((few / "eval" / "eval_info.json").read_text())
+    info = latest_eval(few)
     assert len(info["checkpoints"]) == 2 and info["best_checkpoint"] in info["checkpoints"]
     capsys.readouterr()
 

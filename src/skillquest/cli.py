@@ -94,6 +94,31 @@ def _per_stage(text: str) -> str:
     return text
 
 
+def _policy_config(items: list[str] | None, policy: str) -> dict[str, Any]:
+    """[POLICY:]KEY=VALUE pairs for `policy` (VALUE as JSON, else text; tokenizer.KEY for
+    QueST's tokenizer); a POLICY: prefix keeps a pair to that policy of a comparison."""
+    fields: dict[str, Any] = {}
+    for item in items or ():
+        owner, colon, rest = item.partition(":")
+        if colon and "=" not in owner:
+            if owner != policy:
+                continue
+            item = rest
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--policy-config {item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        *parents, name = key.split(".")
+        target = fields
+        for parent in parents:
+            target = target.setdefault(parent, {})
+        target[name] = value
+    return fields
+
+
 def _add_protocol_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--protocol",
@@ -146,6 +171,13 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
         help="train on camera images without colour jitter and random shifts",
     )
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
+    p.add_argument(
+        "--policy-config",
+        action="append",
+        metavar="KEY=VALUE",
+        help="a field of the policy's config over its preset, e.g. execution_horizon=2 or "
+        "tokenizer.codebook_size=256; compare: quest:KEY=VALUE for one policy (repeatable)",
+    )
     p.add_argument(
         "--mixed-precision",
         default="auto",
@@ -421,6 +453,13 @@ def main(argv: list[str] | None = None) -> int:
         help="evaluate every checkpoint of the last stage and report the best",
     )
     e.add_argument(
+        "--policy-config",
+        action="append",
+        metavar="KEY=VALUE",
+        help="an inference setting of the policy's config, e.g. execution_horizon=2, "
+        "greedy=true, top_k=1 (repeatable; the results go to their own folder)",
+    )
+    e.add_argument(
         "--final-checkpoint",
         dest="best_checkpoint",
         action="store_const",
@@ -474,7 +513,13 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "train":
             args = _apply_protocol(args, "train", NEW_POLICY_DEFAULTS, args.policy)
             stages = _stage_configs(args, POLICIES[args.policy][0].training_stages)
-            run = replace(_run_config(args), policy=args.policy, preset=args.preset, stages=stages)
+            run = replace(
+                _run_config(args),
+                policy=args.policy,
+                preset=args.preset,
+                stages=stages,
+                policy_config=_policy_config(args.policy_config, args.policy),
+            )
             pipeline.train(run, args.run, args.resume)
             say(f"policy saved to {Path(args.run) / 'policy'}")
         elif args.command == "finetune":
@@ -505,7 +550,8 @@ def main(argv: list[str] | None = None) -> int:
                     else pipeline.evaluate_run
                 )
                 tasks = pipeline.resolve_tasks(saved.suite, args.tasks) if args.tasks else None
-                infos.append(evaluate(r, _eval_config(run_args), tasks))
+                settings = _policy_config(args.policy_config, saved.policy)
+                infos.append(evaluate(r, _eval_config(run_args), tasks, settings))
             say(results_table(infos))
             say(
                 json.dumps(
@@ -526,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
                     policy=name,
                     preset=own.preset,
                     stages=_stage_configs(own, POLICIES[name][0].training_stages, known),
+                    policy_config=_policy_config(args.policy_config, name),
                 )
             args = _apply_protocol(args, "eval", EVAL_DEFAULTS)
             summary = pipeline.compare(

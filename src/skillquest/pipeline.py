@@ -13,6 +13,7 @@ A comparison (`compare`) holds one run folder per policy and comparison.{json,md
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -35,7 +36,7 @@ from skillquest.evaluate import (
     rollout,
     write_report,
 )
-from skillquest.policies import Policy, load_policy, make_policy
+from skillquest.policies import POLICIES, Policy, load_policy, make_policy
 from skillquest.serialization import atomic_write_text, config_from_dict, read_json
 from skillquest.train import TrainConfig, Trainer, complete_checkpoints, process_state
 
@@ -60,6 +61,9 @@ class RunConfig:
     # None keeps the pretrained policy's values.
     decoder_loss_weight: float | None = None
     finetune_decoder: bool | None = None
+    # Fields of the policy's config over its preset (QueST's tokenizer fields under
+    # "tokenizer"), e.g. {"execution_horizon": 2, "tokenizer": {"codebook_size": 256}}.
+    policy_config: dict[str, Any] = field(default_factory=dict)
     # The named protocol (skillquest.protocols) the run started from, and the options given
     # explicitly that differ from it.
     protocol: str | None = None
@@ -202,20 +206,23 @@ def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
 
 
 def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDataset]:
+    bench = lb if run.is_libero else mw
+    shapes = {k: bench.obs_shape(k, run.image_size) for k in run.obs_keys}
+    # A bad field of the policy's config is refused before anything is written.
+    make_config = POLICIES[run.policy][1] if run.policy in POLICIES else None
+    if make_config is not None:
+        make_config(run.preset, bench.ACTION_DIM, shapes, num_tasks=1, **run.policy_config)
     start_run(run, run_dir, resume)
     embs = task_embeddings(run, run.tasks, run_dir)
-    if run.is_libero:
-        assert embs is not None
-        shapes = {k: lb.obs_shape(k, run.image_size) for k in run.obs_keys}
+    if embs is not None:
         task = {"task_emb_dim": len(next(iter(embs.values())))}
-        action_dim = lb.ACTION_DIM
     else:
-        shapes = {k: mw.obs_shape(k, run.image_size) for k in run.obs_keys}
         task = {"num_tasks": len(task_ids())}
-        action_dim = mw.ACTION_DIM
     # The initial weights are a function of the seed, as the batches are.
     torch.manual_seed(next(iter(run.stages.values())).seed if run.stages else 0)
-    policy = make_policy(run.policy, run.preset, action_dim, shapes, **task)
+    policy = make_policy(
+        run.policy, run.preset, bench.ACTION_DIM, shapes, **task, **run.policy_config
+    )
     dataset = load_dataset(run, policy, embs)
     policy.set_obs_stats(dataset.obs_stats())
     for stage in policy.training_stages:
@@ -257,12 +264,69 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
     return policy
 
 
+def eval_folder(
+    run_dir: str | Path,
+    run: RunConfig,
+    config: EvalConfig,
+    tasks: tuple[str, ...] | None = None,
+    policy_config: dict[str, Any] | None = None,
+    best_checkpoint: bool = False,
+) -> Path:
+    """runs/<name>/eval/<settings>: one folder per evaluation setting, so that no result
+    overwrites another (e.g. 50ep_seed1, 50ep_seed1_execution_horizon=2_best-checkpoint)."""
+    parts = [f"{config.episodes}ep", f"seed{config.seed}"]
+    if tasks is not None and tuple(tasks) != tuple(run.tasks):
+        joined = ",".join(tasks)
+        digest = hashlib.sha256(joined.encode()).hexdigest()[:8]
+        parts.append(f"tasks-{joined if len(joined) <= 40 else digest}")
+    defaults = EvalConfig()
+    if config.max_steps is not None:
+        parts.append(f"max{config.max_steps}steps")
+    if (config.envs_per_task, config.max_envs) != (defaults.envs_per_task, defaults.max_envs):
+        parts.append(f"envs{config.envs_per_task}x{config.max_envs}")  # the sampling order
+    parts += [f"{k}={v}" for k, v in sorted((policy_config or {}).items())]
+    if best_checkpoint:
+        parts.append("best-checkpoint")
+    return Path(run_dir) / "eval" / "_".join(parts)
+
+
+def latest_eval(run_dir: str | Path) -> dict:
+    """The eval_info of a run's most recent evaluation (eval/latest.json names its folder)."""
+    pointer = Path(run_dir) / "eval" / "latest.json"
+    if not pointer.is_file():
+        raise FileNotFoundError(f"{run_dir} has not been evaluated yet (no {pointer})")
+    return read_json(Path(run_dir) / "eval" / read_json(pointer)["folder"] / "eval_info.json")
+
+
+def _mark_latest(out_dir: Path) -> None:
+    if process_state().is_main_process:
+        text = json.dumps({"folder": out_dir.name}) + "\n"
+        atomic_write_text(out_dir.parent / "latest.json", text)
+
+
+def with_inference_settings(policy: Policy, settings: dict[str, Any] | None) -> Policy:
+    """The policy with fields of its config replaced for inference (execution_horizon,
+    top_k, greedy, …), checked by the config as at construction."""
+    if settings:
+        unknown = sorted(set(settings) - {f.name for f in fields(policy.config)})
+        if unknown:
+            raise ValueError(f"{type(policy.config).__name__} has no field(s) {unknown}")
+        policy.config = replace(policy.config, **settings)
+    return policy
+
+
 def evaluate_run(
-    run_dir: str | Path, config: EvalConfig, tasks: tuple[str, ...] | None = None
+    run_dir: str | Path,
+    config: EvalConfig,
+    tasks: tuple[str, ...] | None = None,
+    policy_config: dict[str, Any] | None = None,
 ) -> dict:
     run = load_run_config(run_dir)
-    policy = load_policy(Path(run_dir) / "policy")
-    return evaluate_policy(policy, run, Path(run_dir), config, tasks, Path(run_dir) / "eval")
+    policy = with_inference_settings(load_policy(Path(run_dir) / "policy"), policy_config)
+    out = eval_folder(run_dir, run, config, tasks, policy_config)
+    info = evaluate_policy(policy, run, Path(run_dir), config, tasks, out)
+    _mark_latest(out)
+    return info
 
 
 def evaluate_policy(
@@ -285,7 +349,10 @@ def evaluate_policy(
 
 
 def evaluate_checkpoints(
-    run_dir: str | Path, config: EvalConfig, tasks: tuple[str, ...] | None = None
+    run_dir: str | Path,
+    config: EvalConfig,
+    tasks: tuple[str, ...] | None = None,
+    policy_config: dict[str, Any] | None = None,
 ) -> dict:
     """Evaluate every checkpoint of a run's last stage; eval_info of the best one, with
     each checkpoint's mean success under `checkpoints` (the paper's few-shot reporting:
@@ -296,12 +363,12 @@ def evaluate_checkpoints(
     found = complete_checkpoints(run_dir / stage / "checkpoints")
     if not found:
         raise FileNotFoundError(f"no checkpoints in {run_dir / stage / 'checkpoints'}")
+    folder = eval_folder(run_dir, run, config, tasks, policy_config, best_checkpoint=True)
     infos = {}
     for checkpoint in found:
-        out = run_dir / "eval" / "checkpoints" / checkpoint.name
-        infos[checkpoint.name] = evaluate_policy(
-            load_policy(checkpoint), run, run_dir, config, tasks, out
-        )
+        policy = with_inference_settings(load_policy(checkpoint), policy_config)
+        out = folder / "checkpoints" / checkpoint.name
+        infos[checkpoint.name] = evaluate_policy(policy, run, run_dir, config, tasks, out)
     best = max(infos, key=lambda k: infos[k]["overall"]["mean_task_pc_success"])
     info = {
         **infos[best],
@@ -309,7 +376,8 @@ def evaluate_checkpoints(
         "checkpoints": {k: v["overall"]["mean_task_pc_success"] for k, v in infos.items()},
     }
     if process_state().is_main_process:
-        write_report(info, run_dir / "eval")
+        write_report(info, folder)
+    _mark_latest(folder)
     return info
 
 
