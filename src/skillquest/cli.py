@@ -580,7 +580,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             say((Path(args.run) / "comparison.md").read_text())
             say(json.dumps({n: r["mean_task_pc_success"] for n, r in summary["runs"].items()}))
-    except (FileNotFoundError, FileExistsError, KeyError, ValueError) as err:
+    except (FileNotFoundError, FileExistsError, KeyError, ValueError, ArithmeticError) as err:
         print(f"skillquest {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

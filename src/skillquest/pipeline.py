@@ -13,8 +13,10 @@ A comparison (`compare`) holds one run folder per policy and comparison.{json,md
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -22,7 +24,7 @@ from typing import Any
 import torch
 
 from skillquest.data.collect import CollectConfig, collect
-from skillquest.data.dataset import DemoDataset
+from skillquest.data.dataset import DemoDataset, check_files
 from skillquest.data.language import CLIP_MODEL, embed_instructions
 from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
@@ -134,10 +136,40 @@ def load_dataset(run: RunConfig, policy: Policy, task_embs: dict | None) -> Demo
     )
 
 
+_LOCKS: dict[Path, Any] = {}  # run folder -> its open lock file, held until the process ends
+
+
+def lock_run(run_dir: Path) -> None:
+    """Hold `run_dir/.lock` for the life of this process, or refuse with the holder's PID.
+    The OS drops the lock of a process that dies, so a stale lock is simply taken over."""
+    key = run_dir.resolve()
+    if key in _LOCKS:
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handle = open(run_dir / ".lock", "a+")  # noqa: SIM115 - kept open to hold the lock
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "unknown"
+        handle.close()
+        raise FileExistsError(
+            f"{run_dir} is in use by process {holder} (a train or finetune running there); "
+            "wait for it to end or choose another run folder"
+        ) from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    _LOCKS[key] = handle
+
+
 def start_run(run: RunConfig, run_dir: Path, resume: bool) -> None:
-    """Write the run's config.json; an existing run is only continued (`resume`), and only
-    with the settings it was started with."""
+    """Lock the run folder and write the run's config.json; an existing run is only
+    continued (`resume`), and only with the settings it was started with."""
     state = process_state()
+    if state.is_main_process:
+        lock_run(run_dir)
     path = run_dir / "config.json"
     if path.exists():
         if not resume:
@@ -212,6 +244,7 @@ def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDat
     make_config = POLICIES[run.policy][1] if run.policy in POLICIES else None
     if make_config is not None:
         make_config(run.preset, bench.ACTION_DIM, shapes, num_tasks=1, **run.policy_config)
+    check_files(demo_files(run), run.obs_keys)
     start_run(run, run_dir, resume)
     embs = task_embeddings(run, run.tasks, run_dir)
     if embs is not None:
@@ -257,6 +290,7 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
             if not hasattr(policy.config, name):
                 raise ValueError(f"{name} is a QueST setting; {run.policy} has no {name}")
             setattr(policy.config, name, value)  # saved with the fine-tuned policy
+    check_files(demo_files(run), run.obs_keys)
     start_run(run, run_dir, resume)
     dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
     _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)

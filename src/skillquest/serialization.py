@@ -64,6 +64,19 @@ def _coerce(hint: Any, value: Any) -> Any:
     if origin is dict and isinstance(value, dict):
         _, value_hint = typing.get_args(hint)
         return {k: _coerce(value_hint, v) for k, v in value.items()}
+    if origin is typing.Literal and value not in typing.get_args(hint):
+        raise ValueError(f"expected one of {typing.get_args(hint)}, got {value!r}")
+    # Scalars: a wrong type here would surface later as an obscure error inside torch.
+    if hint is bool and not isinstance(value, bool):
+        raise ValueError(f"expected true or false, got {value!r}")
+    if hint is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ValueError(f"expected an integer, got {value!r}")
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"expected a number, got {value!r}")
+        return float(value)
+    if hint is str and not isinstance(value, str):
+        raise ValueError(f"expected text, got {value!r}")
     return value
 
 
@@ -108,6 +121,16 @@ def atomic_write_text(path: Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def load_weights(module: torch.nn.Module, path: Path) -> None:
+    """Load a safetensors file into `module` (strict); a truncated or foreign file is an
+    error that names it."""
+    try:
+        safetensors.torch.load_model(module, path, strict=True)
+    except (OSError, RuntimeError, safetensors.SafetensorError) as e:
+        message = f"{path} cannot be loaded (truncated, corrupt or of another model): {e}"
+        raise ValueError(message) from e
 
 
 class PretrainedMixin:
@@ -155,5 +178,5 @@ class PretrainedMixin:
             raise FileNotFoundError(f"no {WEIGHTS_NAME} in {directory}: the weights are missing")
         model = cls(config)  # type: ignore[call-arg]
         module = typing.cast(torch.nn.Module, model)
-        safetensors.torch.load_model(module, weights, strict=True)
+        load_weights(module, weights)
         return module.to(device)  # type: ignore[return-value]

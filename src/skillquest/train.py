@@ -24,7 +24,9 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import shutil
+import sys
 import tempfile
 import time
 from contextlib import nullcontext
@@ -40,7 +42,7 @@ from tqdm import tqdm
 from skillquest.data.augmentation import ImageAugmentation, camera_keys
 from skillquest.data.dataset import DemoDataset
 from skillquest.policies.base import Policy, select_rows
-from skillquest.serialization import atomic_write_text
+from skillquest.serialization import atomic_write_text, load_weights
 
 
 @dataclass
@@ -73,6 +75,10 @@ class TrainConfig:
 def _cpu_only() -> bool:
     """Machines without an accelerator train on the CPU, over gloo when distributed."""
     return not torch.accelerator.is_available()
+
+
+class NonFiniteError(ArithmeticError):
+    """Training produced a NaN or infinite loss or gradient."""
 
 
 def cpu_has_fast_bf16() -> bool:
@@ -240,10 +246,11 @@ class Trainer:
             shutil.rmtree(doomed)
 
     def load_checkpoint(self, path: Path) -> None:
-        import safetensors.torch
-
-        safetensors.torch.load_model(self.policy, path / "model.safetensors", strict=True)
-        state = torch.load(path / "training_state.pt", weights_only=True)
+        load_weights(self.policy, path / "model.safetensors")
+        try:
+            state = torch.load(path / "training_state.pt", weights_only=True)
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+            raise ValueError(f"{path / 'training_state.pt'} cannot be loaded: {e}") from e
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         rng = state["torch_rng"]
@@ -255,6 +262,17 @@ class Trainer:
             )
         self.step = state["step"]
         self.elapsed_s = state["elapsed_s"]
+
+    def _resume_from_newest_intact(self) -> None:
+        """Load the newest checkpoint that loads; a corrupt one is said and skipped."""
+        for path in reversed(complete_checkpoints(self.checkpoint_dir)):
+            try:
+                self.load_checkpoint(path)
+                return
+            except ValueError as e:
+                if self.accelerator.is_main_process:
+                    print(f"{self.dir.name}: skipping a corrupt checkpoint: {e}", file=sys.stderr)
+        raise ValueError(f"no intact checkpoint in {self.checkpoint_dir} to resume from")
 
     def _truncate_metrics(self, step: int) -> None:
         """Drop the logged rows past `step`: a resumed run logs them again."""
@@ -320,6 +338,15 @@ class Trainer:
         if self.scaler:
             self.scaler.unscale_(self.optimizer)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip)
+        # fp16's scaler skips overflowing steps itself; anywhere else a non-finite loss (hence
+        # gradient) would turn the weights into NaN: stop before the optimizer step. The norm
+        # is of the averaged gradients, so every process of a launch stops together.
+        if self.scaler is None and not grad_norm.isfinite():
+            raise NonFiniteError(
+                f"{self.dir}: non-finite loss ({totals['loss']}) or gradient norm "
+                f"({float(grad_norm)}) at step {self.step + 1}; the weights were not updated "
+                f"and the last checkpoint ({self.latest_checkpoint() or 'none yet'}) is intact"
+            )
         if self.scaler:
             self.scaler.step(self.optimizer)  # skipped when the scaled gradients overflowed
             self.scaler.update()
@@ -359,7 +386,7 @@ class Trainer:
                 if leftover not in complete:
                     shutil.rmtree(leftover, ignore_errors=True)
         if latest is not None:
-            self.load_checkpoint(latest)
+            self._resume_from_newest_intact()
             if main:
                 self._truncate_metrics(self.step)
         else:

@@ -13,13 +13,17 @@ is complete (written as <task>.hdf5.partial, then renamed); partial files are re
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import multiprocessing as mp
 import os
 import queue
+import signal
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -104,14 +108,41 @@ def _file_matches(path: Path, config: CollectConfig, task: str) -> bool:
         return False
 
 
-def collect_task(task: str, config: CollectConfig, progress=None) -> str:
+_progress: Any = None  # a worker's queue of collected-demo counts, set by _init_worker
+
+
+def _init_worker(progress: Any) -> None:
+    """Pool initializer: the progress queue (inherited through fork), and SIGKILL when the
+    collecting process dies (Linux), so that a killed `collect` leaves no orphans."""
+    global _progress
+    _progress = progress
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: workers finish their task
+        pass
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _open_partial(partial: Path) -> h5py.File:
+    try:
+        return h5py.File(partial, "w")
+    except BlockingIOError as e:
+        raise FileExistsError(
+            f"{partial} is being written by another process (a collect into the same folder "
+            "is running); wait for it to end or choose another output folder"
+        ) from e
+
+
+def collect_task(task: str, config: CollectConfig) -> str:
     out = Path(config.out_dir) / f"{task}.hdf5"
     partial = out.with_name(out.name + ".partial")
     env = mw.make_env(task, config.seed, config.obs_keys, config.image_size)
     policy = mw.expert(task)
     kept, attempt = 0, 0
     max_attempts = config.max_attempts_factor * config.num_demos
-    with h5py.File(partial, "w") as f:
+    with _open_partial(partial) as f:
         data = f.create_group("data")
         while kept < config.num_demos:
             if attempt >= max_attempts:
@@ -139,8 +170,8 @@ def collect_task(task: str, config: CollectConfig, progress=None) -> str:
                 episode_seed=seed, layout=episode["layout"], num_samples=len(episode["actions"])
             )
             kept += 1
-            if progress is not None:
-                progress.put(1)
+            if _progress is not None:
+                _progress.put(1)
         data.attrs.update(
             env_name=f"{task}-v3",
             task=task,
@@ -178,12 +209,12 @@ def collect(config: CollectConfig) -> list[Path]:
     atomic_write_text(out_dir / "collect_config.json", json.dumps(asdict(config), indent=2) + "\n")
     if todo:
         ctx = mp.get_context("fork")  # workers inherit imports; envs are built inside them
-        with (
-            ctx.Manager() as manager,
-            ProcessPoolExecutor(min(config.workers, len(todo)), mp_context=ctx) as pool,
-        ):
-            progress = manager.Queue()
-            futures = [pool.submit(collect_task, t, config, progress) for t in todo]
+        progress = ctx.Queue()
+        workers = min(config.workers, len(todo))
+        with ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_init_worker, initargs=(progress,)
+        ) as pool:
+            futures = [pool.submit(collect_task, t, config) for t in todo]
             total = len(todo) * config.num_demos
             with tqdm(total=total, desc="collect demos", unit="demo") as bar:
                 done = 0

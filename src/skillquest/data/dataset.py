@@ -131,6 +131,28 @@ class DemoDataset:
         return stats
 
 
+def check_files(files: Sequence[str | os.PathLike[str]], obs_keys: Sequence[str]) -> None:
+    """What a run checks before it writes anything: every file exists, is HDF5 with
+    data/demo_*, and its first demo has the observation keys (the full read comes later)."""
+    if not files:
+        raise ValueError("no demonstration files given")
+    for file in map(Path, files):
+        if not file.is_file():
+            raise FileNotFoundError(f"demonstration file {file} does not exist")
+        try:
+            with h5py.File(file, "r") as f:
+                demos = sorted(k for k in f.get("data", {}) if k.startswith("demo_"))
+                if not demos:
+                    raise ValueError(f"{file}: no data/demo_i groups")
+                have = sorted(f["data"][demos[0]].get("obs", {}))
+        except OSError as e:
+            message = f"{file} is not a readable HDF5 file (truncated or corrupt?): {e}"
+            raise ValueError(message) from e
+        missing = [k for k in obs_keys if k not in have]
+        if missing:
+            raise KeyError(f"{file}: data/{demos[0]}/obs has no {missing} (it has {have})")
+
+
 def task_name(path: str | os.PathLike[str]) -> str:
     """The task of a demonstration file: `data.attrs['task']`, else its file name (LIBERO's
     `<task>_demo.hdf5` gives `<task>`)."""
@@ -198,6 +220,11 @@ def _read_file(
             if actions.ndim != 2 or not np.isfinite(actions).all():
                 raise ValueError(f"{path}: data/{name}/actions is not a finite (T, A) array")
             for key, value in obs.items():
+                if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+                    step = int(np.argwhere(~np.isfinite(value))[0][0])
+                    raise ValueError(
+                        f"{path}: data/{name}/obs/{key} is not finite (first at step {step})"
+                    )
                 if len(value) != len(actions):
                     raise ValueError(
                         f"{path}: data/{name}/obs/{key} has {len(value)} steps, "
