@@ -318,3 +318,20 @@ def test_corrupt_weights_are_named_and_resume_falls_back_to_an_intact_checkpoint
     assert "skipping a corrupt checkpoint" in capsys.readouterr().err
     rows = (tmp_path / "stage" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["step"] for r in rows] == [1, 2, 3, 4, 5]  # went on from step 3
+
+
+def test_data_that_fails_to_load_leaves_no_run_behind(synthetic_demos, tmp_path, capsys):
+    from skillquest.cli import main
+
+    path = synthetic_demos / "reach.hdf5"
+    with h5py.File(path, "a") as f:
+        f["data/demo_0/obs/obs_gt"][5, 1] = np.inf
+    run = tmp_path / "run"
+    args = ["train", "--data", str(synthetic_demos), "--tasks", "reach", "--run", str(run)]
+    args += ["--steps", "1", "--batch-size", "4"]
+    assert main(args) == 2
+    assert "obs/obs_gt is not finite (first at step 5)" in capsys.readouterr().err
+    assert not (run / "config.json").exists()
+    with h5py.File(path, "a") as f:
+        f["data/demo_0/obs/obs_gt"][5, 1] = 0.0
+    assert main(args) == 0

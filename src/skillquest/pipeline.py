@@ -6,7 +6,8 @@ A run folder:
     runs/<name>/config.json              RunConfig: policy, data, tasks, preset, stages
     runs/<name>/<stage>/                 each stage's checkpoints and metrics.jsonl
     runs/<name>/policy/                  the trained policy (config.json + model.safetensors)
-    runs/<name>/eval/                    eval_info.json, results.md
+    runs/<name>/eval/<settings>/         eval_info.json, results.md (one per setting)
+    runs/<name>/eval/latest.json         the folder of the newest evaluation
 
 A comparison (`compare`) holds one run folder per policy and comparison.{json,md}.
 """
@@ -17,6 +18,8 @@ import fcntl
 import hashlib
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -194,6 +197,20 @@ def start_run(run: RunConfig, run_dir: Path, resume: bool) -> None:
     state.wait_for_everyone()
 
 
+@contextmanager
+def started(run: RunConfig, run_dir: Path, resume: bool) -> Iterator[None]:
+    """`start_run`, undone when the setup inside fails (data that does not load, say): a
+    failed start leaves nothing that blocks the corrected command."""
+    new = not (run_dir / "config.json").exists()
+    start_run(run, run_dir, resume)
+    try:
+        yield
+    except BaseException:
+        if new and process_state().is_main_process:
+            (run_dir / "config.json").unlink(missing_ok=True)
+        raise
+
+
 def _same(a: RunConfig, b: RunConfig, name: str) -> bool:
     """Paths compare as the folders they name (./data/ is data)."""
     x, y = getattr(a, name), getattr(b, name)
@@ -206,8 +223,9 @@ def load_run_config(run_dir: str | Path) -> RunConfig:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: {run_dir} is not a skillquest run folder")
+    data = read_json(path)
     try:
-        return config_from_dict(RunConfig, read_json(path))
+        return config_from_dict(RunConfig, data)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{path}: {e}") from e
 
@@ -245,19 +263,19 @@ def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDat
     if make_config is not None:
         make_config(run.preset, bench.ACTION_DIM, shapes, num_tasks=1, **run.policy_config)
     check_files(demo_files(run), run.obs_keys)
-    start_run(run, run_dir, resume)
-    embs = task_embeddings(run, run.tasks, run_dir)
-    if embs is not None:
-        task = {"task_emb_dim": len(next(iter(embs.values())))}
-    else:
-        task = {"num_tasks": len(task_ids())}
-    # The initial weights are a function of the seed, as the batches are.
-    torch.manual_seed(next(iter(run.stages.values())).seed if run.stages else 0)
-    policy = make_policy(
-        run.policy, run.preset, bench.ACTION_DIM, shapes, **task, **run.policy_config
-    )
-    dataset = load_dataset(run, policy, embs)
-    policy.set_obs_stats(dataset.obs_stats())
+    with started(run, run_dir, resume):
+        embs = task_embeddings(run, run.tasks, run_dir)
+        if embs is not None:
+            task = {"task_emb_dim": len(next(iter(embs.values())))}
+        else:
+            task = {"num_tasks": len(task_ids())}
+        # The initial weights are a function of the seed, as the batches are.
+        torch.manual_seed(next(iter(run.stages.values())).seed if run.stages else 0)
+        policy = make_policy(
+            run.policy, run.preset, bench.ACTION_DIM, shapes, **task, **run.policy_config
+        )
+        dataset = load_dataset(run, policy, embs)
+        policy.set_obs_stats(dataset.obs_stats())
     for stage in policy.training_stages:
         _run_stage(policy, stage, run, dataset, run_dir, resume)
     save_policy(policy, run_dir)
@@ -291,8 +309,8 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
                 raise ValueError(f"{name} is a QueST setting; {run.policy} has no {name}")
             setattr(policy.config, name, value)  # saved with the fine-tuned policy
     check_files(demo_files(run), run.obs_keys)
-    start_run(run, run_dir, resume)
-    dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
+    with started(run, run_dir, resume):
+        dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
     _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)
     save_policy(policy, run_dir)
     return policy

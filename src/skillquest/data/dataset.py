@@ -150,7 +150,7 @@ def check_files(files: Sequence[str | os.PathLike[str]], obs_keys: Sequence[str]
             raise ValueError(message) from e
         missing = [k for k in obs_keys if k not in have]
         if missing:
-            raise KeyError(f"{file}: data/{demos[0]}/obs has no {missing} (it has {have})")
+            raise ValueError(f"{file}: data/{demos[0]}/obs has no {missing} (it has {have})")
 
 
 def task_name(path: str | os.PathLike[str]) -> str:
