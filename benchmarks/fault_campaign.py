@@ -77,6 +77,7 @@ def run_with_kills(
     log: list,
     max_kills: int = 3,
     where: Callable[[], str] | None = None,
+    stages: dict[str, Callable[[], bool]] | None = None,
 ) -> int:
     """Run `command`, SIGKILL it at a random moment of its uninterrupted `duration`, rerun
     (the command resumes) until it ends on its own; returns the number of kills. Processes
@@ -85,10 +86,16 @@ def run_with_kills(
     while True:
         process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         delay = rng.uniform(0.2, 0.9) * duration if kills < max_kills else float("inf")
+        # A stage to kill in: wait until it has begun, then kill within a second or two.
+        begun = rng.choice(list(stages.values())) if stages else None
         family: set[int] = set()
         deadline = time.time() + delay
-        while time.time() < deadline and process.poll() is None:
+        while process.poll() is None:
             family |= descendants(process.pid)
+            if begun is not None and delay != float("inf") and begun():
+                deadline, begun = time.time() + rng.uniform(0.1, 1.5), None
+            if time.time() >= deadline and begun is None:
+                break
             time.sleep(0.05)
         if process.poll() is not None or delay == float("inf"):
             _, err = process.communicate()
@@ -159,8 +166,12 @@ def kills_campaign(out: Path, kills_wanted: int, rng: random.Random) -> dict:
         checks["collect"].append(same_demos(out / "ref-data", r / "data"))
         run = r / "run"
         command = cli("train", "--data", str(r / "data"), *TRAIN, "--run", str(run), "--resume")
+        begun = {
+            "tokenizer": lambda run=run: (run / "tokenizer" / "train_config.json").exists(),
+            "prior": lambda run=run: (run / "prior" / "train_config.json").exists(),
+        }
         stage = lambda run=run: "prior" if (run / "prior").exists() else "tokenizer"  # noqa: E731
-        total += run_with_kills(command, rng, durations["train"], log, where=stage)
+        total += run_with_kills(command, rng, durations["train"], log, where=stage, stages=begun)
         checks["train"].append(same_weights(ref / "policy", run / "policy"))
         command = cli("finetune", "--from", str(run), "--data", str(r / "data"), *FINETUNE)
         total += run_with_kills(

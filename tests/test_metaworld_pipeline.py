@@ -262,7 +262,9 @@ def test_eval_keeps_at_most_max_envs_alive_and_runs_every_episode(demos):
             alive.remove(id(env))
             super().close(env)
 
-    config = EvalConfig(episodes=3, seed=1, max_steps=15, envs_per_task=2, max_envs=3)
+    config = EvalConfig(
+        episodes=3, seed=1, max_steps=15, envs_per_task=2, max_envs=3, env_workers=0
+    )
     info = rollout(policy, Counted(("obs_gt",)), TASKS, task_ids(), config)
     assert most[0] == 3 and not alive  # capped, and all closed at the end
     assert [t["n_episodes"] for t in info["per_task"]] == [3, 3]
@@ -302,9 +304,9 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert main([*evaluate, "--episodes", "2", "--policy-config", "execution_horizon=2"]) == 0
     folders = sorted(p.name for p in (fewshot / "eval").iterdir() if p.is_dir())
     assert folders == [
-        "1ep_seed1_envs1x50",
-        "1ep_seed1_envs1x50_best-checkpoint",
-        "2ep_seed1_envs1x50_execution_horizon=2",
+        "1ep_seed1_envs1x50g2",
+        "1ep_seed1_envs1x50g2_best-checkpoint",
+        "2ep_seed1_envs1x50g2_execution_horizon=2",
     ]
     assert latest_eval(fewshot)["overall"]["n_episodes"] == 2
     assert (
@@ -457,3 +459,58 @@ def test_the_resolved_precision_is_saved_with_the_stage(demos, tmp_path, monkeyp
     Trainer(policy, dataset, TrainConfig(steps=1, batch_size=4), tmp_path / "prior").run()
     saved = json.loads((tmp_path / "prior" / "train_config.json").read_text())
     assert saved["mixed_precision"] == "no"
+
+
+@pytest.mark.parametrize("groups", [1, 2, 3])
+def test_the_env_worker_gives_the_episodes_of_the_in_process_path(groups, demos):
+    _, files = demos
+    policy = small_policy(DemoDataset(files, ("obs_gt",), task_ids()))
+    infos = []
+    for workers in (0, 1):
+        config = EvalConfig(
+            episodes=5,
+            seed=2,
+            max_steps=40,
+            envs_per_task=3,
+            env_groups=groups,
+            env_workers=workers,
+        )
+        infos.append(evaluate_metaworld(policy, TASKS, task_ids(), config))
+    local, pooled = ([t["metrics"] for t in info["per_task"]] for info in infos)
+    assert local == pooled and infos[0]["overall"]["env_steps"] == infos[1]["overall"]["env_steps"]
+    assert all(len(m["successes"]) == 5 for m in local)
+
+
+def test_a_killed_env_worker_is_an_error_not_a_hang(demos):
+    import os
+    import signal
+
+    from skillquest.envs import episodes
+
+    _, files = demos
+    policy = small_policy(DemoDataset(files, ("obs_gt",), task_ids()))
+    workers = []
+    original = episodes.WorkerRunner.__init__
+
+    def remember(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        workers.append(self.process)
+
+    calls = [0]
+    select = policy.select_action
+
+    def kill_after_some_steps(batch, active=None):
+        calls[0] += 1
+        if calls[0] == 5:
+            os.kill(workers[0].pid, signal.SIGKILL)
+        return select(batch, active)
+
+    policy.select_action = kill_after_some_steps
+    episodes.WorkerRunner.__init__ = remember
+    try:
+        config = EvalConfig(episodes=4, seed=2, max_steps=200, envs_per_task=2)
+        with pytest.raises(RuntimeError, match=r"evaluation worker \(pid \d+\) died"):
+            evaluate_metaworld(policy, TASKS, task_ids(), config)
+    finally:
+        episodes.WorkerRunner.__init__ = original
+    assert not workers[0].is_alive()

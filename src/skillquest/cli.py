@@ -315,6 +315,16 @@ def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> N
         "--max-envs", type=_positive_int, default=50, help="envs alive at once, all tasks"
     )
     p.add_argument("--videos", type=_count, default=0, help="mp4s per task (camera policies)")
+    p.add_argument(
+        "--env-groups", type=_positive_int, default=2, help="groups of envs stepped in turn"
+    )
+    p.add_argument(
+        "--env-workers",
+        type=int,
+        choices=[0, 1],
+        default=1,
+        help="1: a worker process steps the envs while the policy acts; 0: all in this one",
+    )
 
 
 def _eval_config(args: argparse.Namespace) -> EvalConfig:
@@ -324,6 +334,8 @@ def _eval_config(args: argparse.Namespace) -> EvalConfig:
         envs_per_task=args.envs_per_task,
         max_envs=args.max_envs,
         videos=args.videos,
+        env_groups=args.env_groups,
+        env_workers=args.env_workers,
     )
 
 

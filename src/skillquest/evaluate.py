@@ -12,11 +12,10 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,6 +24,7 @@ from tqdm import tqdm
 from skillquest.data.collect import episode_seed
 from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
+from skillquest.envs.episodes import Envs, GroupState, LocalRunner, Plan, WorkerRunner
 from skillquest.policies.base import Policy, eval_mode
 from skillquest.serialization import atomic_write_text
 
@@ -37,23 +37,11 @@ class EvalConfig:
     envs_per_task: int = 10  # episodes of a task that run at the same time
     max_envs: int = 50  # envs alive at once, over all tasks (memory: LIBERO envs are big)
     videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
-
-
-class Envs(Protocol):
-    """What the rollout loop needs of a benchmark: envs per task, episode starts, steps."""
-
-    max_steps: int
-    upside_down: bool  # camera images as rendered by OpenGL; flipped for videos
-
-    def make(self, task: str) -> Any: ...
-
-    def reset(self, env: Any, task: str, episode: int) -> dict[str, np.ndarray]: ...
-
-    def step(self, env: Any, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
-        """Observations, success, and whether the env ended the episode itself."""
-        ...
-
-    def close(self, env: Any) -> None: ...
+    # The envs in `env_groups` groups stepped in turn; with a worker process (env_workers 1)
+    # one group's env steps overlap the policy's call for the next. Results depend on the
+    # groups, not on the worker.
+    env_groups: int = 2
+    env_workers: int = 1
 
 
 @dataclass
@@ -107,17 +95,6 @@ class LiberoEnvs:
         lb.close(env)
 
 
-@dataclass
-class _Slot:
-    task: str
-    task_id: int
-    env: object
-    episode: int = -1
-    steps: int = 0
-    history: deque | None = None  # the last h observation dicts
-    frames: list | None = None  # (3, H, W) images of a recorded episode
-
-
 def evaluate_metaworld(
     policy: Policy,
     tasks: Sequence[str],
@@ -145,7 +122,8 @@ def rollout(
     out_dir: str | Path | None = None,
     task_embs: dict[str, torch.Tensor] | None = None,
 ) -> dict:
-    """Many episodes at once: one batched policy call per step for all live envs.
+    """Many episodes at once: one batched policy call per group of envs and step, the env
+    steps of one group overlapping the policy's call for the next (skillquest.envs.episodes).
     `task_embs` (per task) go into the batch as `task_emb` for language-conditioned
     policies. Under torch.distributed every process takes every N-th task, and the results
     are gathered into one eval_info (written, with videos, by process 0)."""
@@ -153,105 +131,59 @@ def rollout(
     everything = list(tasks)
     tasks = everything[rank::world]
     shapes = policy.config.obs_shapes
-    obs_keys = tuple(shapes)
-    image_keys = [k for k in obs_keys if len(shapes[k]) == 3]
-    max_steps = config.max_steps or envs.max_steps
-    history = policy.config.obs_history
+    image_keys = [k for k in shapes if len(shapes[k]) == 3]
+    plan = Plan(
+        tasks=tasks,
+        task_ids=task_ids,
+        episodes=config.episodes,
+        envs_per_task=config.envs_per_task,
+        max_envs=config.max_envs,
+        groups=config.env_groups,
+        max_steps=config.max_steps or envs.max_steps,
+        obs_keys=tuple(shapes),
+        history=policy.config.obs_history,
+        video_key=image_keys[0] if image_keys and rank == 0 else None,
+        videos=config.videos,
+        out_dir=Path(out_dir) if out_dir is not None else None,
+        write_video=write_video,
+    )
+    embedding = {task_ids[t]: e for t, e in (task_embs or {}).items()}
     policy.eval()
     torch.manual_seed(config.seed)  # the policy's sampling, so that a rerun is identical
-    pending = {task: deque(range(config.episodes)) for task in tasks}
-    # One opening per env a task may run at once; slots take them in task order, at most
-    # `max_envs` envs alive, and a slot whose task has no episodes left moves on.
-    openings = deque(t for t in tasks for _ in range(min(config.envs_per_task, config.episodes)))
-    slots = [_Slot("", -1, None) for _ in range(min(config.max_envs, len(openings)))]
-    results: dict[str, list[tuple[bool, int]]] = {t: [] for t in tasks}
-    task_id = torch.zeros(len(slots), dtype=torch.long)
-    task_emb = None
-    if task_embs is not None:
-        task_emb = torch.zeros(len(slots), len(next(iter(task_embs.values()))))
-    active = torch.zeros(len(slots), dtype=torch.bool)
-
-    def open_env(i: int) -> bool:
-        """Slot i gets an env of the next task waiting for one (False: none waits)."""
-        slot = slots[i]
-        if slot.env is not None:
-            envs.close(slot.env)
-            slot.env = None
-        while openings and not pending[openings[0]]:
-            openings.popleft()  # its episodes are all taken by envs already open
-        if not openings:
-            return False
-        slot.task = openings.popleft()
-        slot.task_id, slot.env = task_ids[slot.task], envs.make(slot.task)
-        task_id[i] = slot.task_id
-        if task_emb is not None and task_embs is not None:
-            task_emb[i] = task_embs[slot.task]
-        return True
-
-    def start(i: int) -> None:
-        slot = slots[i]
-        if (slot.env is None or not pending[slot.task]) and not open_env(i):
-            active[i] = False
-            return
-        slot.episode = pending[slot.task].popleft()
-        obs = envs.reset(slot.env, slot.task, slot.episode)
-        slot.steps = 0
-        slot.history = deque([obs] * history, maxlen=history)
-        record = bool(image_keys) and slot.episode < config.videos and rank == 0
-        slot.frames = [obs[image_keys[0]]] if record else None
-        active[i] = True
-
-    policy.reset()
-    for i in range(len(slots)):
-        start(i)
-    policy_s = env_s = 0.0
-    env_steps = 0
-    total = len(tasks) * config.episodes
     began = time.perf_counter()
-    with tqdm(total=total, desc="evaluate", unit="episode", disable=rank != 0) as bar:
-        while active.any():
-            t0 = time.perf_counter()
-            obs = {
-                k: torch.from_numpy(np.stack([[o[k] for o in s.history or ()] for s in slots]))
-                for k in obs_keys
-            }  # each (S, h, ...)
-            batch = {"obs": obs, "task_id": task_id}
-            if task_emb is not None:
-                batch["task_emb"] = task_emb
-            actions = policy.select_action(batch, active=active)
-            actions = actions.float().cpu().numpy()
-            t1 = time.perf_counter()
-            finished = []
-            for i in active.nonzero().squeeze(1).tolist():
-                slot = slots[i]
-                obs_now, success, ended = envs.step(slot.env, actions[i])
-                slot.steps += 1
-                env_steps += 1
-                assert slot.history is not None
-                slot.history.append(obs_now)
-                if slot.frames is not None:
-                    slot.frames.append(obs_now[image_keys[0]])
-                if success or ended or slot.steps >= max_steps:
-                    results[slot.task].append((success, slot.steps))
-                    if slot.frames is not None and out_dir is not None:
-                        name = f"{slot.task}_ep{slot.episode}_{'success' if success else 'fail'}"
-                        frames = (
-                            [f[:, ::-1] for f in slot.frames] if envs.upside_down else slot.frames
-                        )
-                        write_video(Path(out_dir) / "videos" / f"{name}.mp4", frames)
-                    finished.append(i)
-                    bar.update(1)
-            if finished:
-                policy.reset(torch.tensor(finished))
-                for i in finished:
-                    start(i)
-            t2 = time.perf_counter()
-            policy_s += t1 - t0
-            env_s += t2 - t1
+    runner = WorkerRunner(envs, plan) if config.env_workers else LocalRunner(envs, plan)
+    policy_s = 0.0
+    try:
+        states = runner.start()
+        queues: list[Any] = [None] * runner.num_groups
+        in_flight = [False] * runner.num_groups
+        total = len(tasks) * config.episodes
+        with tqdm(total=total, desc="evaluate", unit="episode", disable=rank != 0) as bar:
+            while True:
+                for g in range(runner.num_groups):
+                    if in_flight[g]:
+                        states[g] = runner.result(g)
+                        in_flight[g] = False
+                        bar.update(states[g].finished)
+                    if not states[g].active.any():
+                        continue
+                    t0 = time.perf_counter()
+                    policy.set_queue_state(queues[g])
+                    actions = _act(policy, states[g], embedding)
+                    queues[g] = policy.queue_state()
+                    policy_s += time.perf_counter() - t0
+                    runner.submit(g, actions)
+                    in_flight[g] = True
+                if not any(in_flight):
+                    break
+        results, env_steps, env_s = runner.close()
+    except BaseException:
+        if isinstance(runner, WorkerRunner):
+            runner.terminate()
+        raise
+    finally:
+        policy.reset()
     elapsed = time.perf_counter() - began
-    for slot in slots:
-        if slot.env is not None:
-            envs.close(slot.env)
     if world > 1:
         shares: list[Any] = [None] * world
         torch.distributed.all_gather_object(shares, (results, env_steps, policy_s, env_s))
@@ -263,12 +195,31 @@ def rollout(
         eval_s=round(elapsed, 2),
         env_steps=env_steps,
         env_steps_per_s=round(env_steps / elapsed, 1),
+        policy_s=round(policy_s, 2),
+        env_s=round(env_s, 2),
+        # Of the policy + env time; with the worker the two overlap, so both can be large.
         policy_share=round(policy_s / max(policy_s + env_s, 1e-9), 3),
         config=asdict(config),
     )
     if out_dir is not None and rank == 0:
         write_report(info, Path(out_dir))
     return info
+
+
+def _act(policy: Policy, state: GroupState, embedding: dict[int, torch.Tensor]) -> np.ndarray:
+    """One action per row of a group; rows that began an episode get a fresh plan."""
+    if state.restarted.any():
+        policy.reset(torch.from_numpy(state.restarted))
+    task_id = torch.from_numpy(state.task_id)
+    batch: dict[str, Any] = {
+        "obs": {k: torch.from_numpy(v) for k, v in state.obs.items()},
+        "task_id": task_id,
+    }
+    if embedding:
+        default = next(iter(embedding.values()))
+        batch["task_emb"] = torch.stack([embedding.get(int(i), default) for i in task_id])
+    actions = policy.select_action(batch, active=torch.from_numpy(state.active))
+    return actions.float().cpu().numpy()
 
 
 def _process() -> tuple[int, int]:

@@ -334,8 +334,10 @@ def eval_folder(
     defaults = EvalConfig()
     if config.max_steps is not None:
         parts.append(f"max{config.max_steps}steps")
-    if (config.envs_per_task, config.max_envs) != (defaults.envs_per_task, defaults.max_envs):
-        parts.append(f"envs{config.envs_per_task}x{config.max_envs}")  # the sampling order
+    layout = (config.envs_per_task, config.max_envs, config.env_groups)
+    if layout != (defaults.envs_per_task, defaults.max_envs, defaults.env_groups):
+        # They decide the order of the policy's random draws, hence the episodes.
+        parts.append(f"envs{config.envs_per_task}x{config.max_envs}g{config.env_groups}")
     parts += [f"{k}={v}" for k, v in sorted((policy_config or {}).items())]
     if best_checkpoint:
         parts.append("best-checkpoint")

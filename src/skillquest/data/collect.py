@@ -13,13 +13,10 @@ is complete (written as <task>.hdf5.partial, then renamed); partial files are re
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import json
 import multiprocessing as mp
 import os
 import queue
-import signal
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from skillquest.envs import metaworld as mw
+from skillquest.processes import die_with_parent
 from skillquest.serialization import atomic_write_text
 
 
@@ -112,17 +110,11 @@ _progress: Any = None  # a worker's queue of collected-demo counts, set by _init
 
 
 def _init_worker(progress: Any) -> None:
-    """Pool initializer: the progress queue (inherited through fork), and SIGKILL when the
-    collecting process dies (Linux), so that a killed `collect` leaves no orphans."""
+    """Pool initializer: the progress queue (inherited through fork); the worker dies with
+    the collecting process, so that a killed `collect` leaves no orphans."""
     global _progress
     _progress = progress
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: workers finish their task
-        pass
-    if os.getppid() == 1:  # the parent died before prctl took effect
-        os._exit(1)
+    die_with_parent()
 
 
 def _open_partial(partial: Path) -> h5py.File:

@@ -149,6 +149,14 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         else:
             self._next[rows] = self.execution_horizon
 
+    def queue_state(self) -> tuple[Tensor | None, Tensor | None]:
+        """The receding-horizon queue, to be put back by `set_queue_state`: lets one policy
+        serve several batches of envs in turn, each with its own queue."""
+        return self._queue, self._next
+
+    def set_queue_state(self, state: tuple[Tensor | None, Tensor | None] | None) -> None:
+        self._queue, self._next = state if state is not None else (None, None)
+
     @torch.no_grad()
     def select_action(self, batch: Batch, active: Tensor | None = None) -> Tensor:
         """One action per row; rows whose queue is empty get a new chunk, in one call.
