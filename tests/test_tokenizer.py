@@ -225,3 +225,20 @@ def test_checkpoint_errors(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match=r"unknown config field.*encoder_width"):
         SkillTokenizer.load_config(tmp_path)
+
+
+def test_fsq_rounds_in_fp32_under_cpu_bf16_autocast():
+    """Under the trainer's bf16 autocast the tokens must be those of fp32 latents: FSQ's
+    bound and rounding run in fp32 (only the matrix products around it are bf16)."""
+    from conftest import smooth_actions
+
+    tokenizer = tiny_tokenizer().eval()
+    actions = smooth_actions(64, 32, 3)
+    with torch.no_grad():
+        latents = tokenizer.encode_latents(actions)
+        exact = tokenizer.quantize(latents)[1]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            under_autocast = tokenizer.quantize(latents)[1]
+            projected = tokenizer.quantizer.project_in(latents)
+    assert projected.dtype == torch.bfloat16  # autocast is on around FSQ
+    assert torch.equal(exact, under_autocast)

@@ -228,7 +228,16 @@ class SkillTokenizer(PretrainedMixin, nn.Module):
         return self.encoder(x + self.token_positions)
 
     def quantize(self, latents: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """→ (codes (B, n, encoder_dim), tokens (B, n), auxiliary loss)."""
+        """→ (codes (B, n, encoder_dim), tokens (B, n), auxiliary loss).
+
+        In the quantizer's own precision whatever autocast says: a bf16 input projection
+        moves latents across FSQ's rounding boundaries, so tokens under bf16 training would
+        differ from fp32 ones (vector-quantize-pytorch turns off CUDA autocast only)."""
+        weight = next(self.quantizer.parameters(), None)
+        with torch.autocast(latents.device.type, enabled=False):
+            return self._quantize(latents.to(weight.dtype) if weight is not None else latents)
+
+    def _quantize(self, latents: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         if isinstance(self.quantizer, FSQ):
             codes, tokens = self.quantizer(latents)
             return codes, tokens.long(), latents.new_zeros(())
