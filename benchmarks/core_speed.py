@@ -17,6 +17,7 @@ gripper_states; a 512-d instruction embedding; A=7).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import platform
 import time
@@ -73,16 +74,28 @@ def make_batch(b: int, setting: str = "metaworld-state") -> dict:
 
 
 def train_step_seconds(
-    policy: QuestPolicy, stage: str, b: int, steps: int, setting: str = "metaworld-state"
+    policy: QuestPolicy,
+    stage: str,
+    b: int,
+    steps: int,
+    setting: str = "metaworld-state",
+    precision: str = "fp32",
+    cached_targets: bool = False,
 ) -> float:
+    """One optimizer step; `precision` bf16 is the trainer's autocast; `cached_targets`
+    hands the prior its target tokens as the trainer does (computed once per dataset)."""
     policy.set_stage(stage)  # type: ignore[arg-type]
     policy.train()
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-4, weight_decay=1e-4)
     batch = make_batch(b, setting)
+    if cached_targets:
+        batch["target_tokens"] = policy.target_tokens(batch["actions"])
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
     def step() -> None:
-        loss, _ = policy(batch)
+        with autocast:
+            loss, _ = policy(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -113,21 +126,27 @@ def main() -> None:
         "tokenizer_params_m": round(sum(p.numel() for p in policy.tokenizer.parameters()) / 1e6, 3),
         "prior_params_m": round(sum(p.numel() for p in policy.prior.parameters()) / 1e6, 3),
     }
-    result["tokenizer_train_samples_per_s"] = round(
-        b / train_step_seconds(policy, "tokenizer", b, args.steps, args.setting), 1
-    )
-    for stage in ("prior", "finetune"):
-        result[f"{stage}_train_samples_per_s"] = round(
-            b / train_step_seconds(policy, stage, b, args.steps, args.setting), 1
-        )
+    # Training, fp32 and the trainer's bf16 autocast side by side, measured back to back.
+    modes = {"fp32": {}, "bf16": {"precision": "bf16"}}
+    modes_prior = {**modes, "bf16 + cached targets": {"precision": "bf16", "cached_targets": True}}
+    for stage, stage_modes in (("tokenizer", modes), ("prior", modes_prior), ("finetune", modes)):
+        result[f"{stage}_train_samples_per_s"] = {
+            name: round(
+                b / train_step_seconds(policy, stage, b, args.steps, args.setting, **kwargs), 1
+            )
+            for name, kwargs in stage_modes.items()
+        }
+    # Inference: fp32 weights and a bf16 copy, side by side.
     policy.eval()
+    models = {"fp32": policy, "bf16 weights": copy.deepcopy(policy).to(torch.bfloat16)}
     for size in (1, 50):
         batch = make_batch(size, args.setting)
-        with torch.inference_mode():
-            chunk = timed(lambda batch=batch: policy.predict_action_chunk(batch), args.repeats)
-            plan = timed(lambda batch=batch: policy.plan_actions(batch), args.repeats)
-        result[f"chunk_latency_ms_b{size}"] = round(chunk * 1e3, 2)
-        result[f"plan_latency_ms_b{size}"] = round(plan * 1e3, 2)
+        for name, model in models.items():
+            with torch.inference_mode():
+                chunk = timed(lambda b=batch, m=model: m.predict_action_chunk(b), args.repeats)
+                plan = timed(lambda b=batch, m=model: m.plan_actions(b), args.repeats)
+            result.setdefault(f"chunk_latency_ms_b{size}", {})[name] = round(chunk * 1e3, 2)  # type: ignore[union-attr]
+            result.setdefault(f"plan_latency_ms_b{size}", {})[name] = round(plan * 1e3, 2)  # type: ignore[union-attr]
     print(json.dumps(result, indent=2))
 
 
