@@ -79,6 +79,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "prior_dim": 192,
         "prior_layers": 4,
         "prior_heads": 4,
+        # No dropout in the prior: at CPU budgets (a few epochs) it only slows learning —
+        # on ten hard MetaWorld tasks 66.6 % success without, 55.6 % with (docs/results.md).
+        "attn_dropout": 0.0,
+        "embed_dropout": 0.0,
         "image_embed_dim": 128,
         "lowdim_embed_dim": 64,
     },
