@@ -335,3 +335,15 @@ def test_data_that_fails_to_load_leaves_no_run_behind(synthetic_demos, tmp_path,
     with h5py.File(path, "a") as f:
         f["data/demo_0/obs/obs_gt"][5, 1] = 0.0
     assert main(args) == 0
+
+
+def test_configs_refuse_counts_that_make_no_sense():
+    from skillquest.evaluate import EvalConfig
+
+    with pytest.raises(ValueError, match="TrainConfig.batch_size must be at least 1, got 0"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(ValueError, match="TrainConfig.steps must be at least 1"):
+        TrainConfig(steps=0)
+    TrainConfig(steps=0, epochs=2)  # epochs decide the length
+    with pytest.raises(ValueError, match="EvalConfig.episodes must be at least 1, got 0"):
+        EvalConfig(episodes=0)

@@ -43,6 +43,14 @@ class EvalConfig:
     env_groups: int = 2
     env_workers: int = 1
 
+    def __post_init__(self) -> None:
+        for name in ("episodes", "envs_per_task", "max_envs", "env_groups"):
+            value = getattr(self, name)
+            if value < 1:
+                raise ValueError(f"EvalConfig.{name} must be at least 1, got {value}")
+        if self.env_workers not in (0, 1) or self.videos < 0:
+            raise ValueError("EvalConfig: env_workers must be 0 or 1 and videos at least 0")
+
 
 @dataclass
 class MetaWorldEnvs:
@@ -281,7 +289,8 @@ def eval_info(results: dict[str, list[tuple[bool, int]]], task_ids: dict[str, in
 
 def write_report(info: dict, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out_dir / "eval_info.json", json.dumps(info, indent=2) + "\n")
+    text = json.dumps(info, indent=2, allow_nan=False)  # NaN is not JSON: never write it
+    atomic_write_text(out_dir / "eval_info.json", text + "\n")
     atomic_write_text(out_dir / "results.md", results_table([info]))
 
 

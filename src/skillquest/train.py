@@ -71,6 +71,20 @@ class TrainConfig:
     # no effect on policies without cameras.
     augmentation: bool = True
 
+    def __post_init__(self) -> None:
+        positive = ["batch_size", "log_every", "checkpoint_every", "keep_checkpoints"]
+        positive += ["gradient_accumulation"] + (["epochs"] if self.epochs is not None else [])
+        positive += ["steps"] if self.epochs is None else []
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(
+                    f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}"
+                )
+        if self.num_checkpoints is not None and self.num_checkpoints < 1:
+            raise ValueError("TrainConfig.num_checkpoints must be at least 1")
+        if not (self.lr > 0 and self.grad_clip > 0 and self.warmup_steps >= 0):
+            raise ValueError("TrainConfig: need lr > 0, grad_clip > 0 and warmup_steps >= 0")
+
 
 def _cpu_only() -> bool:
     """Machines without an accelerator train on the CPU, over gloo when distributed."""
