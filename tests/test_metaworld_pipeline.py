@@ -262,9 +262,7 @@ def test_eval_keeps_at_most_max_envs_alive_and_runs_every_episode(demos):
             alive.remove(id(env))
             super().close(env)
 
-    config = EvalConfig(
-        episodes=3, seed=1, max_steps=15, envs_per_task=2, max_envs=3, env_workers=0
-    )
+    config = EvalConfig(episodes=3, seed=1, max_steps=15, envs_per_task=2, max_envs=3)
     info = rollout(policy, Counted(("obs_gt",)), TASKS, task_ids(), config)
     assert most[0] == 3 and not alive  # capped, and all closed at the end
     assert [t["n_episodes"] for t in info["per_task"]] == [3, 3]
@@ -304,9 +302,9 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert main([*evaluate, "--episodes", "2", "--policy-config", "execution_horizon=2"]) == 0
     folders = sorted(p.name for p in (fewshot / "eval").iterdir() if p.is_dir())
     assert folders == [
-        "1ep_seed1_envs1x50g2",
-        "1ep_seed1_envs1x50g2_best-checkpoint",
-        "2ep_seed1_envs1x50g2_execution_horizon=2",
+        "1ep_seed1_envs1x50g1",
+        "1ep_seed1_envs1x50g1_best-checkpoint",
+        "2ep_seed1_envs1x50g1_execution_horizon=2",
     ]
     assert latest_eval(fewshot)["overall"]["n_episodes"] == 2
     assert (
@@ -508,7 +506,9 @@ def test_a_killed_env_worker_is_an_error_not_a_hang(demos):
     policy.select_action = kill_after_some_steps
     episodes.WorkerRunner.__init__ = remember
     try:
-        config = EvalConfig(episodes=4, seed=2, max_steps=200, envs_per_task=2)
+        config = EvalConfig(
+            episodes=4, seed=2, max_steps=200, envs_per_task=2, env_groups=2, env_workers=1
+        )
         with pytest.raises(RuntimeError, match=r"evaluation worker \(pid \d+\) died"):
             evaluate_metaworld(policy, TASKS, task_ids(), config)
     finally:

@@ -316,14 +316,15 @@ def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> N
     )
     p.add_argument("--videos", type=_count, default=0, help="mp4s per task (camera policies)")
     p.add_argument(
-        "--env-groups", type=_positive_int, default=2, help="groups of envs stepped in turn"
+        "--env-groups", type=_positive_int, default=1, help="groups of envs stepped in turn"
     )
     p.add_argument(
         "--env-workers",
         type=int,
         choices=[0, 1],
-        default=1,
-        help="1: a worker process steps the envs while the policy acts; 0: all in this one",
+        default=0,
+        help="1: a worker process steps the envs while the policy acts on the next group "
+        "(pays off when the policy is slow); 0: all in this process",
     )
 
 

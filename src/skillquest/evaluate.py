@@ -39,9 +39,11 @@ class EvalConfig:
     videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
     # The envs in `env_groups` groups stepped in turn; with a worker process (env_workers 1)
     # one group's env steps overlap the policy's call for the next. Results depend on the
-    # groups, not on the worker.
-    env_groups: int = 2
-    env_workers: int = 1
+    # groups, not on the worker. Off by default: measured on the hard MetaWorld set with
+    # the small QueST, the policy takes ~5 % of the time and the worker's traffic costs
+    # more than the overlap gains (benchmarks/eval_speed.py, docs/results.md).
+    env_groups: int = 1
+    env_workers: int = 0
 
     def __post_init__(self) -> None:
         for name in ("episodes", "envs_per_task", "max_envs", "env_groups"):
