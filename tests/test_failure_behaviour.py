@@ -347,3 +347,34 @@ def test_configs_refuse_counts_that_make_no_sense():
     TrainConfig(steps=0, epochs=2)  # epochs decide the length
     with pytest.raises(ValueError, match="EvalConfig.episodes must be at least 1, got 0"):
         EvalConfig(episodes=0)
+
+
+def test_a_task_file_being_written_by_another_collect_is_a_clear_error(tmp_path):
+    import subprocess
+    import sys
+
+    from skillquest.data.collect import CollectConfig, collect_task
+
+    partial = tmp_path / "reach.hdf5.partial"
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            f"""
+import time, h5py
+f = h5py.File({str(partial)!r}, "w")
+print("open", flush=True)
+time.sleep(60)
+""",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        config = CollectConfig(tasks=("reach",), out_dir=str(tmp_path), num_demos=1)
+        with pytest.raises(FileExistsError, match="being written by another process"):
+            collect_task("reach", config)
+    finally:
+        holder.kill()
+        holder.wait()
