@@ -2,7 +2,11 @@
 
 import json
 import os
+import signal
 import stat
+import subprocess
+import sys
+from contextlib import contextmanager
 from dataclasses import replace
 
 import h5py
@@ -184,37 +188,33 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp
     assert all(torch.isfinite(p).all() for p in policy.parameters())  # not stepped with NaN
 
 
-def test_a_run_folder_is_locked_while_a_run_works_in_it(tmp_path):
-    import signal
-    import subprocess
-    import sys
+@contextmanager
+def holder(code: str, ready: str):
+    """A separate Python process running `code` until it prints `ready`; killed at exit."""
+    process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout.readline().strip() == ready
+        yield process
+    finally:
+        process.send_signal(signal.SIGKILL)
+        process.wait()
 
+
+def test_a_run_folder_is_locked_while_a_run_works_in_it(tmp_path):
     run_dir = tmp_path / "run"
-    holder = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            f"""
-import sys, time
+    code = f"""
+import time
 from pathlib import Path
 from skillquest.pipeline import lock_run
 lock_run(Path({str(run_dir)!r}))
 print("locked", flush=True)
 time.sleep(60)
-""",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert holder.stdout.readline().strip() == "locked"
-        run = pipeline.RunConfig(data_dir="d", tasks=("reach",))
-        with pytest.raises(FileExistsError, match=rf"in use by process {holder.pid}"):
+"""
+    run = pipeline.RunConfig(data_dir="d", tasks=("reach",))
+    with holder(code, "locked") as process:
+        with pytest.raises(FileExistsError, match=rf"in use by process {process.pid}"):
             pipeline.start_run(run, run_dir, resume=False)
         assert not (run_dir / "config.json").exists()
-    finally:
-        holder.send_signal(signal.SIGKILL)
-        holder.wait()
     pipeline.start_run(run, run_dir, resume=False)  # the dead holder's lock is taken over
     assert (run_dir / ".lock").read_text().strip() == str(os.getpid())
 
@@ -350,31 +350,16 @@ def test_configs_refuse_counts_that_make_no_sense():
 
 
 def test_a_task_file_being_written_by_another_collect_is_a_clear_error(tmp_path):
-    import subprocess
-    import sys
-
     from skillquest.data.collect import CollectConfig, collect_task
 
     partial = tmp_path / "reach.hdf5.partial"
-    holder = subprocess.Popen(
-        [
-            sys.executable,
-            "-c",
-            f"""
+    code = f"""
 import time, h5py
 f = h5py.File({str(partial)!r}, "w")
 print("open", flush=True)
 time.sleep(60)
-""",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert holder.stdout.readline().strip() == "open"
+"""
+    with holder(code, "open"):
         config = CollectConfig(tasks=("reach",), out_dir=str(tmp_path), num_demos=1)
         with pytest.raises(FileExistsError, match="being written by another process"):
             collect_task("reach", config)
-    finally:
-        holder.kill()
-        holder.wait()
