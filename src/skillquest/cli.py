@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -58,32 +59,22 @@ COLLECT_DEFAULTS: dict[str, Any] = {
 }
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
+def _number(kind: type, minimum: float, strict: bool, says: str) -> Callable[[str], Any]:
+    """An argparse type: `kind` of the text, refused unless > (strict) or >= `minimum`."""
+
+    def parse(text: str) -> Any:
+        value = kind(text)
+        if not (value > minimum if strict else value >= minimum):
+            raise argparse.ArgumentTypeError(f"must be {says}, got {text}")
+        return value
+
+    return parse
 
 
-def _count(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return value
-
-
-def _nonnegative_float(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
-    return value
+_positive_int = _number(int, 1, False, "a positive integer")
+_count = _number(int, 0, False, "0 or more")
+_positive_float = _number(float, 0, True, "positive")
+_nonnegative_float = _number(float, 0, False, "0 or more")
 
 
 def _per_stage(text: str) -> str:
@@ -292,8 +283,8 @@ def _apply_protocol(
     if values.get("epochs") and args.steps is not None:  # stages given in steps drop epochs
         stages = tuple(protocol.stages(policy)) if policy else ()
         by_steps, epochs = _lengths(args.steps, stages), _lengths(values["epochs"], stages)
-        values["epochs"] = _stage_spec({s: n for s, n in epochs.items() if s not in by_steps})
-        values["epochs"] = values["epochs"] or None
+        kept = {s: n for s, n in epochs.items() if s not in by_steps}
+        values["epochs"] = _stage_spec(kept) if kept else None
     overrides = {}
     for name in {**defaults, **values}:
         given = getattr(args, name, None)

@@ -41,7 +41,7 @@ from skillquest.evaluate import (
     rollout,
     write_report,
 )
-from skillquest.policies import POLICIES, Policy, load_policy, make_policy
+from skillquest.policies import Policy, load_policy, make_policy, policy_config
 from skillquest.serialization import atomic_write_text, config_from_dict, read_json
 from skillquest.train import TrainConfig, Trainer, complete_checkpoints, process_state
 
@@ -258,10 +258,10 @@ def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
 def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDataset]:
     bench = lb if run.is_libero else mw
     shapes = {k: bench.obs_shape(k, run.image_size) for k in run.obs_keys}
-    # A bad field of the policy's config is refused before anything is written.
-    make_config = POLICIES[run.policy][1] if run.policy in POLICIES else None
-    if make_config is not None:
-        make_config(run.preset, bench.ACTION_DIM, shapes, num_tasks=1, **run.policy_config)
+    # An unknown policy or a bad field of its config is refused before anything is written.
+    policy_config(
+        run.policy, run.preset, bench.ACTION_DIM, shapes, num_tasks=1, **run.policy_config
+    )
     check_files(demo_files(run), run.obs_keys)
     with started(run, run_dir, resume):
         embs = task_embeddings(run, run.tasks, run_dir)

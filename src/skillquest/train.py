@@ -76,10 +76,9 @@ class TrainConfig:
         positive += ["gradient_accumulation"] + (["epochs"] if self.epochs is not None else [])
         positive += ["steps"] if self.epochs is None else []
         for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(
-                    f"TrainConfig.{name} must be at least 1, got {getattr(self, name)}"
-                )
+            value = getattr(self, name)
+            if value < 1:
+                raise ValueError(f"TrainConfig.{name} must be at least 1, got {value}")
         if self.num_checkpoints is not None and self.num_checkpoints < 1:
             raise ValueError("TrainConfig.num_checkpoints must be at least 1")
         if not (self.lr > 0 and self.grad_clip > 0 and self.warmup_steps >= 0):
@@ -407,7 +406,8 @@ class Trainer:
             torch.manual_seed(c.seed + acc.process_index)
         if main:
             print(f"{self.dir.name}: mixed precision {c.mixed_precision} on {acc.device.type}")
-        self.targets = self.frozen_targets()
+        # A stage already at its end (a resumed, finished run) needs no targets.
+        self.targets = self.frozen_targets() if self.step < c.steps else {}
         writer = _tensorboard(self.dir) if main else None
         log = open(self.dir / "metrics.jsonl", "a") if main else nullcontext()  # noqa: SIM115
         self.model.train()

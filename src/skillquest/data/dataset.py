@@ -131,23 +131,27 @@ class DemoDataset:
         return stats
 
 
+def _open_demo_file(path: Path) -> h5py.File:
+    """The demonstration file open for reading; a missing or unreadable one is named."""
+    if not path.is_file():
+        raise FileNotFoundError(f"demonstration file {path} does not exist")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {e}") from e
+
+
 def check_files(files: Sequence[str | os.PathLike[str]], obs_keys: Sequence[str]) -> None:
     """What a run checks before it writes anything: every file exists, is HDF5 with
     data/demo_*, and its first demo has the observation keys (the full read comes later)."""
     if not files:
         raise ValueError("no demonstration files given")
     for file in map(Path, files):
-        if not file.is_file():
-            raise FileNotFoundError(f"demonstration file {file} does not exist")
-        try:
-            with h5py.File(file, "r") as f:
-                demos = sorted(k for k in f.get("data", {}) if k.startswith("demo_"))
-                if not demos:
-                    raise ValueError(f"{file}: no data/demo_i groups")
-                have = sorted(f["data"][demos[0]].get("obs", {}))
-        except OSError as e:
-            message = f"{file} is not a readable HDF5 file (truncated or corrupt?): {e}"
-            raise ValueError(message) from e
+        with _open_demo_file(file) as f:
+            demos = sorted(k for k in f.get("data", {}) if k.startswith("demo_"))
+            if not demos:
+                raise ValueError(f"{file}: no data/demo_i groups")
+            have = sorted(f["data"][demos[0]].get("obs", {}))
         missing = [k for k in obs_keys if k not in have]
         if missing:
             raise ValueError(f"{file}: data/{demos[0]}/obs has no {missing} (it has {have})")
@@ -180,13 +184,7 @@ def _read_file(
     num_demos: int | None,
     demo_indices: Sequence[int] | None = None,
 ) -> tuple[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]]:
-    if not path.is_file():
-        raise FileNotFoundError(f"demonstration file {path} does not exist")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path} is not a readable HDF5 file (truncated or corrupt?): {e}") from e
-    with f:
+    with _open_demo_file(path) as f:
         if "data" not in f:
             raise KeyError(f"{path}: no 'data' group (expected data/demo_i/...)")
         data = f["data"]

@@ -28,13 +28,19 @@ POLICIES: dict[str, tuple[type[Policy], Callable[..., Any]]] = {
 }
 
 
+def policy_config(
+    name: str, preset: str, action_dim: int, obs_shapes: dict[str, tuple[int, ...]], **fields: Any
+) -> Any:
+    """The config of policy `name` from its preset and `fields` (checked, nothing built)."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; choose one of {sorted(POLICIES)}")
+    return POLICIES[name][1](preset, action_dim, obs_shapes, **fields)
+
+
 def make_policy(
     name: str, preset: str, action_dim: int, obs_shapes: dict[str, tuple[int, ...]], **fields: Any
 ) -> Policy:
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose one of {sorted(POLICIES)}")
-    cls, build_config = POLICIES[name]
-    return cls(build_config(preset, action_dim, obs_shapes, **fields))
+    return POLICIES[name][0](policy_config(name, preset, action_dim, obs_shapes, **fields))
 
 
 def load_policy(directory: str | Path) -> Policy:
@@ -49,4 +55,4 @@ def load_policy(directory: str | Path) -> Policy:
     return classes[model].from_pretrained(directory)
 
 
-__all__ = ["POLICIES", "Policy", "load_policy", "make_policy"]
+__all__ = ["POLICIES", "Policy", "load_policy", "make_policy", "policy_config"]
