@@ -20,25 +20,11 @@ import argparse
 import copy
 import json
 import platform
-import time
-from collections.abc import Callable
 
 import torch
+from timing import timed
 
 from skillquest.policies.quest import QuestPolicy, quest_config
-
-
-def timed(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
-    """Median seconds per call."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return sorted(times)[len(times) // 2]
-
 
 # setting -> (action dim, observation shapes, task input)
 SETTINGS: dict[str, tuple[int, dict[str, tuple[int, ...]], dict[str, int]]] = {

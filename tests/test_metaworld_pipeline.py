@@ -479,6 +479,38 @@ def test_the_env_worker_gives_the_episodes_of_the_in_process_path(groups, demos)
     assert all(len(m["successes"]) == 5 for m in local)
 
 
+def test_shards_split_tasks_envs_and_groups():
+    from skillquest.envs.episodes import Plan, shard
+
+    plan = Plan(
+        tasks=["a", "b", "c"], task_ids={}, episodes=5, envs_per_task=2, max_envs=50,
+        groups=4, max_steps=10, obs_keys=("obs_gt",), history=1,
+    )  # fmt: skip
+    shares = shard(plan, 2)
+    assert [s.tasks for s in shares] == [["a", "c"], ["b"]]
+    assert [(s.max_envs, s.groups) for s in shares] == [(25, 2), (25, 2)]
+    assert [s.tasks for s in shard(plan, 8)] == [["a"], ["b"], ["c"]]  # no empty share
+
+
+def test_several_env_workers_run_every_episode_reproducibly(demos, tmp_path):
+    from skillquest.pipeline import RunConfig, eval_folder
+
+    _, files = demos
+    policy = small_policy(DemoDataset(files, ("obs_gt",), task_ids()))
+    config = EvalConfig(episodes=3, seed=2, max_steps=30, envs_per_task=2, env_workers=2)
+    threads = torch.get_num_threads()
+    first, second = (evaluate_metaworld(policy, TASKS, task_ids(), config) for _ in range(2))
+    assert torch.get_num_threads() == threads  # the policy's threads are given back
+    per_task = [t["metrics"] for t in first["per_task"]]
+    assert [t["task"] for t in first["per_task"]] == list(TASKS)
+    assert all(len(m["successes"]) == 3 for m in per_task)
+    assert per_task == [t["metrics"] for t in second["per_task"]]
+    lengths = sum(sum(m["episode_lengths"]) for m in per_task)
+    assert first["overall"]["env_steps"] == lengths
+    run = RunConfig(data_dir=str(tmp_path), tasks=TASKS)
+    assert eval_folder(tmp_path, run, config).name == "3ep_seed2_max30steps_envs2x50g1_workers2"
+
+
 def test_a_killed_env_worker_is_an_error_not_a_hang(demos):
     import os
     import signal

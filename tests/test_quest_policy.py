@@ -247,3 +247,25 @@ def test_bfloat16_inference():
     actions = policy.predict_action_chunk(batch, torch.Generator().manual_seed(0))
     assert actions.dtype == torch.bfloat16 and actions.shape == reference.shape
     assert torch.isfinite(actions.float()).all()
+
+
+@pytest.mark.parametrize("precision", ["bf16", "int8"])
+def test_faster_inference_copies_stay_close_to_fp32_and_leave_it_alone(precision):
+    policy = tiny_policy().eval()
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    assert policy.for_inference("fp32") is policy
+    fast = policy.for_inference(precision)
+    assert fast is not policy
+    assert all(torch.equal(v, policy.state_dict()[k]) for k, v in before.items())
+    batch = batch_for(policy, b=4, with_actions=False)
+    context = policy.context(policy.encode_obs(batch), batch)
+    tokens = torch.randint(0, policy.prior.codebook_size, (4, policy.prior.num_tokens))
+    with torch.no_grad():
+        exact = policy.prior(context, tokens).softmax(-1)
+        approx = fast.prior(context.to(fast.prior.head.weight.dtype), tokens).float().softmax(-1)
+        decoded, decoded_fast = policy.tokenizer.decode(tokens), fast.tokenizer.decode(tokens)
+    assert (exact - approx).abs().max() < 0.02  # next-token probabilities
+    assert (decoded - decoded_fast.float()).abs().max() < 0.05  # actions in [-1, 1]
+    assert fast.select_action(batch).dtype == torch.float32
+    with pytest.raises(ValueError, match="inference precision must be one of"):
+        policy.for_inference("fp8")

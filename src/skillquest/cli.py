@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 from skillquest.data.language import CLIP_MODEL
 from skillquest.evaluate import EvalConfig
 from skillquest.policies import POLICIES
+from skillquest.policies.base import INFERENCE_PRECISIONS
 from skillquest.protocols import PROTOCOLS, Protocol, get_protocol
 from skillquest.train import TrainConfig
 
@@ -311,11 +312,17 @@ def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> N
     )
     p.add_argument(
         "--env-workers",
-        type=int,
-        choices=[0, 1],
+        type=_count,
         default=0,
-        help="1: a worker process steps the envs while the policy acts on the next group "
-        "(pays off when the policy is slow); 0: all in this process",
+        help="0: envs stepped in this process; 1: in a worker process, overlapping the "
+        "policy's call for the next group (pays off when the policy is slow); N > 1: N "
+        "workers, each stepping a share of the tasks on its own core",
+    )
+    p.add_argument(
+        "--inference-precision",
+        choices=INFERENCE_PRECISIONS,
+        default="fp32",
+        help="weights the policy acts with: fp32 (exact), bf16 or int8 (faster)",
     )
 
 
@@ -328,6 +335,7 @@ def _eval_config(args: argparse.Namespace) -> EvalConfig:
         videos=args.videos,
         env_groups=args.env_groups,
         env_workers=args.env_workers,
+        inference_precision=args.inference_precision,
     )
 
 

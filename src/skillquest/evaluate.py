@@ -24,8 +24,8 @@ from tqdm import tqdm
 from skillquest.data.collect import episode_seed
 from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
-from skillquest.envs.episodes import Envs, GroupState, LocalRunner, Plan, WorkerRunner
-from skillquest.policies.base import Policy, eval_mode
+from skillquest.envs.episodes import Envs, GroupState, Plan, make_runner
+from skillquest.policies.base import INFERENCE_PRECISIONS, Policy, eval_mode
 from skillquest.serialization import atomic_write_text
 
 
@@ -38,20 +38,26 @@ class EvalConfig:
     max_envs: int = 50  # envs alive at once, over all tasks (memory: LIBERO envs are big)
     videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
     # The envs in `env_groups` groups stepped in turn; with a worker process (env_workers 1)
-    # one group's env steps overlap the policy's call for the next. Results depend on the
-    # groups, not on the worker. Off by default: measured on the hard MetaWorld set with
-    # the small QueST, the policy takes ~5 % of the time and the worker's traffic costs
-    # more than the overlap gains (benchmarks/eval_speed.py, docs/results.md).
+    # one group's env steps overlap the policy's call for the next (results depend on the
+    # groups, not on that worker); with several workers each steps a share of the tasks on
+    # its own core (results depend on the number of workers). See benchmarks/eval_speed.py.
     env_groups: int = 1
     env_workers: int = 0
+    # Weights the policy acts with: fp32 (exact), bf16 or int8 (Policy.for_inference).
+    inference_precision: str = "fp32"
 
     def __post_init__(self) -> None:
         for name in ("episodes", "envs_per_task", "max_envs", "env_groups"):
             value = getattr(self, name)
             if value < 1:
                 raise ValueError(f"EvalConfig.{name} must be at least 1, got {value}")
-        if self.env_workers not in (0, 1) or self.videos < 0:
-            raise ValueError("EvalConfig: env_workers must be 0 or 1 and videos at least 0")
+        if self.env_workers < 0 or self.videos < 0:
+            raise ValueError("EvalConfig: env_workers and videos must be at least 0")
+        if self.inference_precision not in INFERENCE_PRECISIONS:
+            raise ValueError(
+                f"EvalConfig.inference_precision must be one of {INFERENCE_PRECISIONS}, "
+                f"got {self.inference_precision!r}"
+            )
 
 
 @dataclass
@@ -158,10 +164,14 @@ def rollout(
         write_video=write_video,
     )
     embedding = {task_ids[t]: e for t, e in (task_embs or {}).items()}
+    policy = policy.for_inference(config.inference_precision)
     policy.eval()
     torch.manual_seed(config.seed)  # the policy's sampling, so that a rerun is identical
+    threads = torch.get_num_threads()
+    if config.env_workers > 1:
+        torch.set_num_threads(1)  # the cores are the workers'; the policy's share is small
     began = time.perf_counter()
-    runner = WorkerRunner(envs, plan) if config.env_workers else LocalRunner(envs, plan)
+    runner = make_runner(envs, plan, config.env_workers)
     policy_s = 0.0
     try:
         states = runner.start()
@@ -188,11 +198,12 @@ def rollout(
                     break
         results, env_steps, env_s = runner.close()
     except BaseException:
-        if isinstance(runner, WorkerRunner):
+        if hasattr(runner, "terminate"):
             runner.terminate()
         raise
     finally:
         policy.reset()
+        torch.set_num_threads(threads)
     elapsed = time.perf_counter() - began
     if world > 1:
         shares: list[Any] = [None] * world

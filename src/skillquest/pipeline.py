@@ -338,6 +338,10 @@ def eval_folder(
     if layout != (defaults.envs_per_task, defaults.max_envs, defaults.env_groups):
         # They decide the order of the policy's random draws, hence the episodes.
         parts.append(f"envs{config.envs_per_task}x{config.max_envs}g{config.env_groups}")
+    if config.env_workers > 1:  # each worker's share of the tasks has its own slots
+        parts.append(f"workers{config.env_workers}")
+    if config.inference_precision != defaults.inference_precision:
+        parts.append(config.inference_precision)
     parts += [f"{k}={v}" for k, v in sorted((policy_config or {}).items())]
     if best_checkpoint:
         parts.append("best-checkpoint")

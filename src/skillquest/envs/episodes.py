@@ -1,10 +1,12 @@
 """The env side of batched evaluation: slots of envs running the episodes of many tasks,
-stepped one group of slots at a time, in this process or in a worker process.
+stepped one group of slots at a time, in this process or in worker processes.
 
 Groups are what lets env stepping overlap the policy: while a worker steps group A's envs,
 the policy computes group B's actions. The runner is the same object in both places, and
 the policy sees the same observations in the same order, so an evaluation gives the same
-episodes with or without the worker.
+episodes with or without the worker. Several workers (`ShardedRunner`) each run a share
+of the tasks, so that env steps use several cores; the shares change the slots, hence the
+order of the policy's draws: results depend on the number of workers.
 
 No policy is known here (envs/ knows no policy): the runner takes actions and gives
 observations, `(S_g, h, ...)` arrays per key, h the policy's observation history.
@@ -17,7 +19,7 @@ import time
 import traceback
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -289,3 +291,67 @@ class WorkerRunner:
         if self.process.is_alive():
             self.process.kill()
         self.process.join(5)
+
+
+def shard(plan: Plan, shares: int) -> list[Plan]:
+    """`shares` plans, each with every `shares`-th task and its part of the envs and groups;
+    fewer when there are fewer tasks."""
+    n = min(shares, len(plan.tasks))
+    return [
+        replace(
+            plan,
+            tasks=list(plan.tasks[k::n]),
+            max_envs=max(1, plan.max_envs // n),
+            groups=max(1, plan.groups // n),
+        )
+        for k in range(n)
+    ]
+
+
+class ShardedRunner:
+    """One worker per share of the tasks (`shard`); their groups numbered one after the
+    other, so the caller sees one runner whose groups step on several cores."""
+
+    def __init__(self, envs: Envs, plan: Plan, workers: int) -> None:
+        self.workers: list[WorkerRunner] = []
+        try:
+            for share in shard(plan, workers):
+                self.workers.append(WorkerRunner(envs, share))
+        except BaseException:
+            self.terminate()
+            raise
+        self._route = [(w, g) for w, r in enumerate(self.workers) for g in range(r.num_groups)]
+        self.num_groups = len(self._route)
+
+    def start(self) -> list[GroupState]:
+        return [state for w in self.workers for state in w.start()]
+
+    def submit(self, g: int, actions: np.ndarray) -> None:
+        w, local = self._route[g]
+        self.workers[w].submit(local, actions)
+
+    def result(self, g: int) -> GroupState:
+        w, local = self._route[g]
+        return self.workers[w].result(local)
+
+    def close(self) -> tuple[dict[str, list[tuple[bool, int]]], int, float]:
+        results: dict[str, list[tuple[bool, int]]] = {}
+        env_steps, env_s = 0, 0.0
+        for worker in self.workers:
+            r, steps, seconds = worker.close()
+            results.update(r)
+            env_steps, env_s = env_steps + steps, env_s + seconds
+        return results, env_steps, env_s
+
+    def terminate(self) -> None:
+        for worker in self.workers:
+            worker.terminate()
+
+
+def make_runner(envs: Envs, plan: Plan, workers: int) -> LocalRunner | WorkerRunner | ShardedRunner:
+    """Envs in this process (0 workers), in one worker, or in `workers` worker processes."""
+    if workers == 0:
+        return LocalRunner(envs, plan)
+    if workers == 1:
+        return WorkerRunner(envs, plan)
+    return ShardedRunner(envs, plan, workers)

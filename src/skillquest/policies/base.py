@@ -11,6 +11,7 @@ The batch is a dict of tensors: `obs` (a dict per key, (B, h, ...)), `actions` (
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -19,10 +20,15 @@ from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
+from torch.ao.quantization import quantize_dynamic
 
+from skillquest.nn import Transformer
 from skillquest.serialization import PretrainedMixin
 
 Batch = Mapping[str, Any]
+
+# Weights a policy can act with (`Policy.for_inference`): fp32 is exact, the others faster.
+INFERENCE_PRECISIONS = ("fp32", "bf16", "int8")
 
 
 @dataclass
@@ -125,6 +131,28 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         if stage not in (*self.training_stages, self.finetune_stage):
             raise ValueError(f"{type(self).__name__} has no stage {stage!r}")
 
+    def for_inference(self, precision: str = "fp32") -> Policy:
+        """The policy to act with at `precision`: fp32 is this policy; bf16 a copy with
+        bfloat16 weights (inputs are cast where they enter); int8 a copy whose transformer
+        layers have int8 weights, activations quantized per call (PyTorch's dynamic
+        quantization; the matrix-vector products of batch-1 decoding stream 4x fewer bytes).
+        Neither copy can be trained; task success of each is checked against fp32 in
+        docs/results.md."""
+        if precision not in INFERENCE_PRECISIONS:
+            raise ValueError(
+                f"inference precision must be one of {INFERENCE_PRECISIONS}, got {precision!r}"
+            )
+        if precision == "fp32":
+            return self
+        policy = copy.deepcopy(self).eval().requires_grad_(False)
+        if precision == "bf16":
+            return policy.to(torch.bfloat16)
+        for parent in list(policy.modules()):
+            for name, child in parent.named_children():
+                if isinstance(child, Transformer):
+                    setattr(parent, name, quantize_dynamic(child, {nn.Linear}, torch.qint8))
+        return policy
+
     @property
     def execution_horizon(self) -> int:
         """T_a: actions executed from each chunk before replanning (the config's field)."""
@@ -187,4 +215,4 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         index = self._next.clamp_max(self.execution_horizon - 1).to(self._queue.device)
         action = self._queue[torch.arange(b, device=self._queue.device), index]
         self._next += 1
-        return action
+        return action.float()  # fp32 for the env, whatever the weights' precision

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Issue 15, third part. (a) Seen layouts: the authors evaluate MetaWorld on the layouts their
+# demos came from; evaluation seed 0 gives the collection's layouts (episode e = attempt e).
+# (b) Data per task: 100 demos per task (the paper's count) for QueST and ACT.
+set -euo pipefail
+cd "$(dirname "$0")/../.." && . .venv/bin/activate
+HARD=bin-picking,pick-out-of-hole,peg-unplug-side,push-back,coffee-pull,handle-pull-side,soccer,stick-push,push-wall,sweep
+L=runs/ladder
+part=${1:-seen}
+if [ "$part" = seen ]; then
+  skillquest eval --run $L/nodropout-prior-6000 --episodes 50 --seed 0
+  skillquest eval --run runs/hard-compare/act --episodes 50 --seed 0
+  skillquest eval --run runs/hard-compare/quest --episodes 50 --seed 0
+fi
+if [ "$part" = demos100 ]; then
+  skillquest collect metaworld --tasks $HARD --demos 100 --obs-keys obs_gt --out data/metaworld-hard100 --workers 1 --successful-only
+  RECIPE="--data data/metaworld-hard100 --tasks $HARD --preset small --batch-size 128 --lr 1e-3 --warmup-steps 100 --grad-clip 1.0 --checkpoint-every 500"
+  skillquest train $RECIPE --policy quest --run $L/demos100-quest --resume --steps tokenizer=1000,prior=2000
+  skillquest eval --run $L/demos100-quest --episodes 50 --seed 12345
+  skillquest train $RECIPE --policy act --run $L/demos100-act --resume --steps train=3000
+  skillquest eval --run $L/demos100-act --episodes 50 --seed 12345
+fi
+if [ "$part" = authors ]; then
+  # Rung 5: the authors' SkillVAE/SkillGPT (their checkout and venv, AUTHORS_DIR) trained and
+  # evaluated by our pipeline with the same recipe (benchmarks/authors_reference.py).
+  A=${AUTHORS_DIR:-/work/authors}
+  $A/.venv/bin/python -W ignore benchmarks/authors_reference.py --authors-src $A \
+    --data data/metaworld-hard --tasks $HARD --out $L/authors-modules --steps tokenizer=1000,prior=2000
+fi
