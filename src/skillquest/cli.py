@@ -488,6 +488,17 @@ def main(argv: list[str] | None = None) -> int:
     _add_eval_args(m, seed_option="--eval-seed")
     m.add_argument("--latency-repeats", type=_positive_int, default=50, help="timed batch-1 chunks")
 
+    a = sub.add_parser(
+        "analyze", help="a QueST run's skill space (t-SNE), codebook usage, reconstruction"
+    )
+    a.add_argument("--run", required=True, help="a QueST run folder")
+    a.add_argument("--out", help="default <run>/analysis")
+    a.add_argument("--heldout-data", help="demos of held-out tasks (or held-out demos)")
+    a.add_argument("--heldout-tasks", help="their tasks, e.g. ml45-test or a,b,c")
+    a.add_argument(
+        "--max-windows", type=_positive_int, default=20_000, help="windows sampled per dataset"
+    )
+
     args = parser.parse_args(argv)
     if args.command == "protocols":
         print(_protocols_text(args.name))
@@ -570,6 +581,13 @@ def main(argv: list[str] | None = None) -> int:
                     {r: i["overall"]["pc_success"] for r, i in zip(args.run, infos, strict=True)}
                 )
             )
+        elif args.command == "analyze":
+            from skillquest.analysis import analyze_run
+
+            heldout = tuple(task_set(args.heldout_tasks)) if args.heldout_tasks else None
+            out = args.out or Path(args.run) / "analysis"
+            analyze_run(args.run, out, args.heldout_data, heldout, args.max_windows)
+            say((Path(out) / "summary.md").read_text())
         elif args.command == "compare":
             names = args.policies.split(",")
             unknown = sorted(set(names) - set(POLICIES))
