@@ -499,6 +499,45 @@ def main(argv: list[str] | None = None) -> int:
         "--max-windows", type=_positive_int, default=20_000, help="windows sampled per dataset"
     )
 
+    r = sub.add_parser(
+        "reproduce", help="a paper experiment end to end: collect, train, fine-tune, evaluate"
+    )
+    r.add_argument("experiment", choices=["ml45"])
+    r.add_argument(
+        "--protocol",
+        default="metaworld-ml45-state",
+        choices=["metaworld-ml45-state", "metaworld-ml45"],
+        help="state observations (CPU, default) or the paper's camera images (GPU)",
+    )
+    r.add_argument("--policies", default=",".join(POLICIES), help="comma-separated")
+    r.add_argument("--out", default="runs/ml45")
+    r.add_argument("--data", help="default data/<protocol>")
+    r.add_argument("--preset", choices=["small", "paper"], default="small")
+    r.add_argument(
+        "--budget",
+        choices=["cpu", "paper"],
+        default="cpu",
+        help="cpu: equal gradient steps for every policy, the CPU recipe; paper: the "
+        "protocol's epochs and optimizer",
+    )
+    r.add_argument("--pretrain-steps", type=_positive_int, default=10_000)
+    r.add_argument("--finetune-steps", type=_positive_int, default=1_000)
+    r.add_argument("--seeds", default="0,1,2", help="few-shot fine-tuning seeds")
+    r.add_argument(
+        "--no-ablations",
+        dest="ablations",
+        action="store_false",
+        help="skip QueST's few-shot variants (frozen decoder, decoder-loss weight 10)",
+    )
+    r.add_argument("--episodes", type=_positive_int, help="per task (default: the protocol's)")
+    r.add_argument("--eval-seed", type=int, default=1)
+    r.add_argument("--max-steps", type=_positive_int, help="per episode (default 500)")
+    r.add_argument("--env-workers", type=_count, default=0, help="as for eval")
+    r.add_argument("--tasks", help="other training tasks than ML45's (a quick check)")
+    r.add_argument("--heldout-tasks", help="other held-out tasks than ML45's five")
+    r.add_argument("--demos", type=_positive_int, help="collected per task (default 100)")
+    r.add_argument("--report-only", action="store_true", help="write the report of what exists")
+
     args = parser.parse_args(argv)
     if args.command == "protocols":
         print(_protocols_text(args.name))
@@ -581,6 +620,32 @@ def main(argv: list[str] | None = None) -> int:
                     {r: i["overall"]["pc_success"] for r, i in zip(args.run, infos, strict=True)}
                 )
             )
+        elif args.command == "reproduce":
+            from skillquest.experiments.ml45 import ML45, ML45Config
+
+            experiment = ML45(
+                ML45Config(
+                    out=args.out,
+                    protocol=args.protocol,
+                    policies=tuple(args.policies.split(",")),
+                    data_dir=args.data,
+                    preset=args.preset,
+                    budget=args.budget,
+                    pretrain_steps=args.pretrain_steps,
+                    finetune_steps=args.finetune_steps,
+                    seeds=tuple(int(s) for s in args.seeds.split(",")),
+                    ablations=args.ablations,
+                    episodes=args.episodes,
+                    eval_seed=args.eval_seed,
+                    max_steps=args.max_steps,
+                    env_workers=args.env_workers,
+                    tasks=args.tasks,
+                    heldout_tasks=args.heldout_tasks,
+                    demos=args.demos,
+                )
+            )
+            experiment.report() if args.report_only else experiment.run()
+            say((Path(args.out) / "report.md").read_text())
         elif args.command == "analyze":
             from skillquest.analysis import analyze_run
 

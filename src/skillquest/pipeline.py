@@ -424,8 +424,11 @@ def evaluate_checkpoints(
     folder = eval_folder(run_dir, run, config, tasks, policy_config, best_checkpoint=True)
     infos = {}
     for checkpoint in found:
-        policy = with_inference_settings(load_policy(checkpoint), policy_config)
         out = folder / "checkpoints" / checkpoint.name
+        if (out / "eval_info.json").is_file():  # evaluated before an interruption
+            infos[checkpoint.name] = read_json(out / "eval_info.json")
+            continue
+        policy = with_inference_settings(load_policy(checkpoint), policy_config)
         infos[checkpoint.name] = evaluate_policy(policy, run, run_dir, config, tasks, out)
     best = max(infos, key=lambda k: infos[k]["overall"]["mean_task_pc_success"])
     info = {
