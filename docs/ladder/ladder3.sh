@@ -27,3 +27,9 @@ if [ "$part" = authors ]; then
   $A/.venv/bin/python -W ignore benchmarks/authors_reference.py --authors-src $A \
     --data data/metaworld-hard --tasks $HARD --out $L/authors-modules --steps tokenizer=1000,prior=2000
 fi
+if [ "$part" = sampling ]; then
+  # Inference only, on the best policy so far: less sampling noise in the skill tokens.
+  for setting in greedy=true temperature=0.5 top_k=2; do
+    skillquest eval --run $L/nodropout-prior-6000 --episodes 50 --seed 12345 --policy-config $setting
+  done
+fi
