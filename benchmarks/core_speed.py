@@ -1,6 +1,7 @@
-"""Speed of the QueST core with the paper preset, printed as JSON.
+"""Speed of the QueST core (paper preset by default), printed as JSON.
 
     python benchmarks/core_speed.py [--threads 2] [--steps 5] [--setting libero-images --batch 32]
+        [--preset small] [--train-only]
 
 - tokenizer_train_samples_per_s: stage-1 step (forward, backward, AdamW), B=256, A=4;
 - prior_train_samples_per_s: stage-2 step, B=256, context = task embedding + one 39-d
@@ -8,7 +9,7 @@
 - finetune_train_samples_per_s: the few-shot step (prior NLL + 10 x decoder L1), B=256;
 - chunk_latency_ms_b1 / _b50: prior sampling (top-k, KV cache) + decoding all T=32 actions;
 - plan_latency_ms_b1 / _b50: the same, decoding only the T_a=8 executed actions, which is
-  what select_action does.
+  what select_action does; both for each inference precision (fp32, bf16, int8 weights).
 Settings: `metaworld-state` (default: one 39-d state, 45 task ids, A=4) or `libero-images`
 (the authors' LIBERO observations: two 128x128 cameras, joint_states, ee_pos,
 gripper_states; a 512-d instruction embedding; A=7).
@@ -17,13 +18,13 @@ gripper_states; a 512-d instruction embedding; A=7).
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import platform
 
 import torch
 from timing import timed
 
+from skillquest.policies.base import INFERENCE_PRECISIONS
 from skillquest.policies.quest import QuestPolicy, quest_config
 
 # setting -> (action dim, observation shapes, task input)
@@ -96,14 +97,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20, help="timed chunks per batch size")
     parser.add_argument("--setting", default="metaworld-state", choices=sorted(SETTINGS))
     parser.add_argument("--batch", type=int, default=256, help="training batch size")
+    parser.add_argument("--preset", default="paper", choices=["paper", "small"])
+    parser.add_argument("--train-only", action="store_true", help="skip the inference timings")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     action_dim, shapes, task = SETTINGS[args.setting]
-    policy = QuestPolicy(quest_config("paper", action_dim, shapes, **task))
+    policy = QuestPolicy(quest_config(args.preset, action_dim, shapes, **task))
     b = args.batch
     result: dict[str, object] = {
-        "preset": "paper",
+        "preset": args.preset,
         "setting": args.setting,
         "batch": b,
         "threads": args.threads,
@@ -122,9 +125,12 @@ def main() -> None:
             )
             for name, kwargs in stage_modes.items()
         }
-    # Inference: fp32 weights and a bf16 copy, side by side.
+    if args.train_only:
+        print(json.dumps(result, indent=2))
+        return
+    # Inference: fp32 and the faster precisions (Policy.for_inference), side by side.
     policy.eval()
-    models = {"fp32": policy, "bf16 weights": copy.deepcopy(policy).to(torch.bfloat16)}
+    models = {p: policy.for_inference(p) for p in INFERENCE_PRECISIONS}
     for size in (1, 50):
         batch = make_batch(size, args.setting)
         for name, model in models.items():

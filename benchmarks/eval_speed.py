@@ -1,5 +1,6 @@
-"""Evaluation throughput: the sequential path against env stepping in a worker process,
-back to back in one run, on the same policy, tasks and episodes. Prints JSON.
+"""Evaluation throughput: the sequential path against env stepping in worker processes (one
+overlapping the policy, or two each stepping half the tasks on its own core), back to back
+in one run, on the same policy, tasks and episodes. Prints JSON.
 
     python benchmarks/eval_speed.py [--run runs/demo] [--tasks a,b,...] [--episodes 10]
 
@@ -25,6 +26,8 @@ MODES = {
     "sequential (1 group, no worker)": {"env_groups": 1, "env_workers": 0},
     "2 groups, no worker": {"env_groups": 2, "env_workers": 0},
     "2 groups, env worker": {"env_groups": 2, "env_workers": 1},
+    "2 env workers, half the tasks each": {"env_groups": 2, "env_workers": 2},
+    "2 env workers, 2 groups each": {"env_groups": 4, "env_workers": 2},
 }
 
 

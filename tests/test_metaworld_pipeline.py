@@ -262,7 +262,9 @@ def test_eval_keeps_at_most_max_envs_alive_and_runs_every_episode(demos):
             alive.remove(id(env))
             super().close(env)
 
-    config = EvalConfig(episodes=3, seed=1, max_steps=15, envs_per_task=2, max_envs=3)
+    config = EvalConfig(  # in this process, where the envs can be counted
+        episodes=3, seed=1, max_steps=15, envs_per_task=2, max_envs=3, env_workers=0
+    )
     info = rollout(policy, Counted(("obs_gt",)), TASKS, task_ids(), config)
     assert most[0] == 3 and not alive  # capped, and all closed at the end
     assert [t["n_episodes"] for t in info["per_task"]] == [3, 3]
@@ -302,9 +304,9 @@ def test_cli_train_finetune_eval(demos, tmp_path, capsys):
     assert main([*evaluate, "--episodes", "2", "--policy-config", "execution_horizon=2"]) == 0
     folders = sorted(p.name for p in (fewshot / "eval").iterdir() if p.is_dir())
     assert folders == [
-        "1ep_seed1_envs1x50g1",
-        "1ep_seed1_envs1x50g1_best-checkpoint",
-        "2ep_seed1_envs1x50g1_execution_horizon=2",
+        "1ep_seed1_envs1x50g1_workers2",
+        "1ep_seed1_envs1x50g1_workers2_best-checkpoint",
+        "2ep_seed1_envs1x50g1_workers2_execution_horizon=2",
     ]
     assert latest_eval(fewshot)["overall"]["n_episodes"] == 2
     assert (

@@ -37,12 +37,13 @@ class EvalConfig:
     envs_per_task: int = 10  # episodes of a task that run at the same time
     max_envs: int = 50  # envs alive at once, over all tasks (memory: LIBERO envs are big)
     videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
-    # The envs in `env_groups` groups stepped in turn; with a worker process (env_workers 1)
-    # one group's env steps overlap the policy's call for the next (results depend on the
-    # groups, not on that worker); with several workers each steps a share of the tasks on
-    # its own core (results depend on the number of workers). See benchmarks/eval_speed.py.
+    # The envs in `env_groups` groups stepped in turn. env_workers 0: in this process; 1: in
+    # a worker process, one group's env steps overlapping the policy's call for the next
+    # (same episodes as 0); N > 1: N workers, each stepping a share of the tasks on its own
+    # core (other episodes: results depend on N, and the eval folder says N). Default 2:
+    # 1.4-1.6x the env steps/s of one process on two cores (benchmarks/eval_speed.py).
     env_groups: int = 1
-    env_workers: int = 0
+    env_workers: int = 2
     # Weights the policy acts with: fp32 (exact), bf16 or int8 (Policy.for_inference).
     inference_precision: str = "fp32"
 

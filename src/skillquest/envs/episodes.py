@@ -89,6 +89,15 @@ class GroupState:
     finished: int
 
 
+def slot_count(plan: Plan) -> int:
+    """Envs alive at once: one opening per env a task may run, at most `max_envs`."""
+    return min(plan.max_envs, min(plan.envs_per_task, plan.episodes) * len(plan.tasks))
+
+
+def group_count(plan: Plan) -> int:
+    return min(plan.groups, slot_count(plan))
+
+
 class EpisodeRunner:
     def __init__(self, envs: Envs, plan: Plan) -> None:
         self.envs, self.plan = envs, plan
@@ -98,9 +107,9 @@ class EpisodeRunner:
         # slot whose task has no episodes left moves on to the next task waiting for one.
         per_task = min(p.envs_per_task, p.episodes)
         self.openings = deque(t for t in p.tasks for _ in range(per_task))
-        n = min(p.max_envs, len(self.openings))
+        n = slot_count(p)
         self.slots = [_Slot() for _ in range(n)]
-        self.groups = [list(range(g, n, p.groups)) for g in range(min(p.groups, n))]
+        self.groups = [list(range(g, n, p.groups)) for g in range(group_count(p))]
         self.results: dict[str, list[tuple[bool, int]]] = {t: [] for t in p.tasks}
         self.env_steps = 0
         self.env_s = 0.0
@@ -219,7 +228,7 @@ def _serve(connection: Any, envs: Envs, plan: Plan) -> None:
     die_with_parent()
     try:
         runner = EpisodeRunner(envs, plan)
-        connection.send(("ok", (runner.num_groups, runner.start())))
+        connection.send(("ok", runner.start()))
         while True:
             call, args = connection.recv()
             if call == "step":
@@ -243,7 +252,9 @@ class WorkerRunner:
         self.process.start()
         theirs.close()
         self.poll_s = poll_s
-        self.num_groups, self._first = self._receive()
+        # The worker opens its envs now; `start` collects their first observations, so that
+        # several workers open theirs at the same time.
+        self.num_groups = group_count(plan)
         self._in_flight: list[int] = []
 
     def _receive(self) -> Any:
@@ -266,7 +277,7 @@ class WorkerRunner:
         )
 
     def start(self) -> list[GroupState]:
-        return self._first
+        return self._receive()
 
     def submit(self, g: int, actions: np.ndarray) -> None:
         try:

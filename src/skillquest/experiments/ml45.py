@@ -80,7 +80,7 @@ class ML45Config:
     tasks: str | None = None
     heldout_tasks: str | None = None
     demos: int | None = None  # collected per task; default the protocol's (100)
-    env_workers: int = 0
+    env_workers: int = 2
     collect_workers: int = 2
     extra: dict[str, Any] = field(default_factory=dict)  # recorded with the report
 
