@@ -33,3 +33,9 @@ if [ "$part" = sampling ]; then
     skillquest eval --run $L/nodropout-prior-6000 --episodes 50 --seed 12345 --policy-config $setting
   done
 fi
+if [ "$part" = act-long ]; then
+  # ACT at the budget of QueST's best rung (1,000 + 6,000 steps: ~2.3x ACT's 3,000 in time).
+  RECIPE="--data data/metaworld-hard --tasks $HARD --preset small --batch-size 128 --lr 1e-3 --warmup-steps 100 --grad-clip 1.0 --checkpoint-every 500"
+  skillquest train $RECIPE --policy act --run $L/act-7000 --resume --steps train=7000
+  skillquest eval --run $L/act-7000 --episodes 50 --seed 12345 --env-workers 0
+fi

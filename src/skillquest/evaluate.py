@@ -286,7 +286,10 @@ def eval_info(results: dict[str, list[tuple[bool, int]]], task_ids: dict[str, in
                 "task": task,
                 "task_id": task_ids[task],
                 "metrics": {"successes": successes, "episode_lengths": [n for _, n in episodes]},
-                "pc_success": 100.0 * float(np.mean(successes)) if successes else float("nan"),
+                # Rounded: 100 * 29/50 is 57.99999999999999 in binary floating point.
+                "pc_success": round(100.0 * float(np.mean(successes)), 6)
+                if successes
+                else float("nan"),
                 "n_episodes": len(successes),
             }
         )
@@ -294,8 +297,8 @@ def eval_info(results: dict[str, list[tuple[bool, int]]], task_ids: dict[str, in
     return {
         "per_task": per_task,
         "overall": {
-            "pc_success": 100.0 * float(np.mean(all_successes)),
-            "mean_task_pc_success": float(np.mean([t["pc_success"] for t in per_task])),
+            "pc_success": round(100.0 * float(np.mean(all_successes)), 6),
+            "mean_task_pc_success": round(float(np.mean([t["pc_success"] for t in per_task])), 6),
             "n_episodes": len(all_successes),
         },
     }

@@ -83,6 +83,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # on ten hard MetaWorld tasks 66.6 % success without, 55.6 % with (docs/results.md).
         "attn_dropout": 0.0,
         "embed_dropout": 0.0,
+        # Less sampling noise and replanning twice as often: 79.4 % against 68.8 % with the
+        # paper's top-k 5 / T_a 8 on the same policy (prior 6,000 steps), no worse at 2,000
+        # (67.4 against 66.6) — ten hard MetaWorld tasks, docs/results.md.
+        "top_k": 2,
+        "execution_horizon": 4,
         "image_embed_dim": 128,
         "lowdim_embed_dim": 64,
     },
