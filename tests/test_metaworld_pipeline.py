@@ -548,3 +548,13 @@ def test_a_killed_env_worker_is_an_error_not_a_hang(demos):
     finally:
         episodes.WorkerRunner.__init__ = original
     assert not workers[0].is_alive()
+
+
+def test_success_rates_are_exact_percentages():
+    from skillquest.evaluate import eval_info
+
+    episodes = [(True, 10)] * 29 + [(False, 500)] * 21  # 100 * 29/50 is 57.99999999999999
+    info = eval_info({"reach": episodes, "door-open": [(True, 5)] * 3}, task_ids())
+    assert info["per_task"][0]["pc_success"] == 58.0
+    assert info["overall"]["mean_task_pc_success"] == 79.0
+    assert info["overall"]["pc_success"] == round(100 * 32 / 53, 6)

@@ -54,3 +54,78 @@ def test_the_experiment_runs_end_to_end_and_a_rerun_skips_every_unit(tmp_path, c
     log = capsys.readouterr().out
     assert log.count("complete, skipped") == 2 + 1 + 1 + 2 * 2  # collect 2, pretrain, eval, 5-shot
     assert json.loads(json.dumps(again["results"])) == json.loads(json.dumps(report["results"]))
+
+
+def test_standard_error_over_seeds():
+    from skillquest.experiments.ml45 import _mean_se
+
+    result = _mean_se({0: {"mean": 60.0}, 1: {"mean": 70.0}, 2: {"mean": 80.0}})
+    assert result == {"mean": 70.0, "se": round(10 / 3**0.5, 2)}  # std (n-1) / sqrt(n)
+    assert _mean_se({0: {"mean": 55.0}}) == {"mean": 55.0, "se": None}
+
+
+def _tiny(tmp_path, **fields) -> ML45Config:
+    settings = dict(
+        out=str(tmp_path / "out"), data_dir=str(tmp_path / "data"), policies=("quest",),
+        tasks="reach", heldout_tasks="drawer-close", demos=5, pretrain_steps=6,
+        finetune_steps=3, seeds=(0,), ablations=False, episodes=1, max_steps=10,
+    )  # fmt: skip
+    return ML45Config(**{**settings, **fields})
+
+
+def test_the_best_checkpoint_is_the_one_with_the_highest_mean(tmp_path):
+    from skillquest import pipeline
+    from skillquest.evaluate import write_report
+
+    experiment = ML45(_tiny(tmp_path))
+    experiment.collect()
+    pre, few = experiment.dir("quest"), experiment.dir("quest", 0)
+    pipeline.train(experiment.pretrain_run("quest"), pre)
+    pipeline.finetune(experiment.fewshot_run("quest", 0), few)
+    run = pipeline.load_run_config(few)
+    folder = pipeline.eval_folder(few, run, experiment.eval, best_checkpoint=True)
+    checkpoints = sorted((few / "finetune" / "checkpoints").iterdir())
+    assert len(checkpoints) == 3
+    for checkpoint, success in zip(checkpoints, (40.0, 90.0, 60.0), strict=True):
+        info = {
+            "per_task": [{"task": "drawer-close", "pc_success": success, "n_episodes": 1,
+                          "metrics": {"successes": [], "episode_lengths": []}}],
+            "overall": {"pc_success": success, "mean_task_pc_success": success, "n_episodes": 1},
+        }  # fmt: skip
+        write_report(info, folder / "checkpoints" / checkpoint.name)  # as if evaluated
+    best = pipeline.evaluate_checkpoints(few, experiment.eval)
+    assert best["best_checkpoint"] == checkpoints[1].name
+    assert best["overall"]["mean_task_pc_success"] == 90.0
+    assert list(best["checkpoints"].values()) == [40.0, 90.0, 60.0]
+
+
+def test_a_unit_killed_mid_way_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = [
+        sys.executable, "-m", "skillquest.cli", "reproduce", "ml45", "--policies", "quest",
+        "--out", str(tmp_path / "out"), "--data", str(tmp_path / "data"), "--tasks", "reach",
+        "--heldout-tasks", "drawer-close", "--demos", "5", "--pretrain-steps", "100",
+        "--finetune-steps", "3", "--seeds", "0", "--no-ablations", "--episodes", "1",
+        "--max-steps", "10",
+    ]  # fmt: skip
+    process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoints = tmp_path / "out" / "quest" / "pretrain" / "prior" / "checkpoints"
+    deadline = time.time() + 400
+    while not (checkpoints.exists() and any(checkpoints.glob("step_*"))):
+        assert process.poll() is None and time.time() < deadline
+        time.sleep(0.2)
+    os.kill(process.pid, signal.SIGKILL)  # in the pretraining unit, after a prior checkpoint
+    process.wait()
+    assert not (tmp_path / "out" / "quest" / "pretrain" / "policy").exists()
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "collect train tasks: complete, skipped" in done.stdout
+    metrics = (tmp_path / "out" / "quest" / "pretrain" / "prior" / "metrics.jsonl").read_text()
+    assert json.loads(metrics.splitlines()[-1])["step"] == 70  # 70 % of the 100 steps
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert "fewshot" in report["results"]["quest"]
