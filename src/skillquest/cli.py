@@ -391,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     d = sub.add_parser("demo", help="collect → train → eval on a few MetaWorld tasks (CPU)")
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--data", default="data/metaworld-demo")
-    d.add_argument("--episodes", type=_positive_int, default=20)
+    d.add_argument("--episodes", type=_positive_int, default=50, help="per task")
 
     pr = sub.add_parser("protocols", help="the paper's protocols, or one protocol's values")
     pr.add_argument("name", nargs="?", choices=sorted(PROTOCOLS))

@@ -521,7 +521,7 @@ def demo(
     num_demos: int = 50,
     tokenizer_steps: int = 1000,
     prior_steps: int = 2000,
-    episodes: int = 20,
+    episodes: int = 50,
     workers: int = 2,
 ) -> dict:
     collect(
@@ -539,7 +539,9 @@ def demo(
         preset="small",
         stages={
             "tokenizer": TrainConfig(steps=tokenizer_steps, **DEMO_TRAINING),
-            "prior": TrainConfig(steps=prior_steps, **DEMO_TRAINING),
+            # fp32: the small prior trains faster without bf16 autocast on this kind of CPU
+            # (1213 against 965 samples/s, benchmarks/core_speed.py --preset small).
+            "prior": TrainConfig(steps=prior_steps, mixed_precision="no", **DEMO_TRAINING),
         },
     )
     train(run, out, resume=True)
