@@ -3,10 +3,7 @@
 # Every variant: 50 episodes per task, evaluation seed 12345 (the demos are from seed 0).
 set -euo pipefail
 cd "$(dirname "$0")/../.." && . .venv/bin/activate
-HARD=bin-picking,pick-out-of-hole,peg-unplug-side,push-back,coffee-pull,handle-pull-side,soccer,stick-push,push-wall,sweep
-L=runs/ladder
-EVAL="--episodes 50 --seed 12345"
-RECIPE="--data data/metaworld-hard --tasks $HARD --preset small --batch-size 128 --lr 1e-3 --warmup-steps 100 --grad-clip 1.0 --checkpoint-every 500"
+. docs/ladder/hard_set.sh
 base=runs/hard-compare/quest  # rung 0's QueST: tokenizer 1000 + prior 2000 steps
 # Inference: replan more often.
 for h in 4 2; do skillquest eval --run $base $EVAL --policy-config execution_horizon=$h; done

@@ -4,8 +4,7 @@
 # (b) Data per task: 100 demos per task (the paper's count) for QueST and ACT.
 set -euo pipefail
 cd "$(dirname "$0")/../.." && . .venv/bin/activate
-HARD=bin-picking,pick-out-of-hole,peg-unplug-side,push-back,coffee-pull,handle-pull-side,soccer,stick-push,push-wall,sweep
-L=runs/ladder
+. docs/ladder/hard_set.sh
 part=${1:-seen}
 if [ "$part" = seen ]; then
   skillquest eval --run $L/nodropout-prior-6000 --episodes 50 --seed 0
@@ -14,7 +13,7 @@ if [ "$part" = seen ]; then
 fi
 if [ "$part" = demos100 ]; then
   skillquest collect metaworld --tasks $HARD --demos 100 --obs-keys obs_gt --out data/metaworld-hard100 --workers 1 --successful-only
-  RECIPE="--data data/metaworld-hard100 --tasks $HARD --preset small --batch-size 128 --lr 1e-3 --warmup-steps 100 --grad-clip 1.0 --checkpoint-every 500"
+  RECIPE="--data data/metaworld-hard100 $OPTS"
   skillquest train $RECIPE --policy quest --run $L/demos100-quest --resume --steps tokenizer=1000,prior=2000
   skillquest eval --run $L/demos100-quest --episodes 50 --seed 12345
   skillquest train $RECIPE --policy act --run $L/demos100-act --resume --steps train=3000
@@ -35,7 +34,6 @@ if [ "$part" = sampling ]; then
 fi
 if [ "$part" = act-long ]; then
   # ACT at the budget of QueST's best rung (1,000 + 6,000 steps: ~2.3x ACT's 3,000 in time).
-  RECIPE="--data data/metaworld-hard --tasks $HARD --preset small --batch-size 128 --lr 1e-3 --warmup-steps 100 --grad-clip 1.0 --checkpoint-every 500"
   skillquest train $RECIPE --policy act --run $L/act-7000 --resume --steps train=7000
   skillquest eval --run $L/act-7000 --episodes 50 --seed 12345 --env-workers 0
 fi

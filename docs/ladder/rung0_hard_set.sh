@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Issue 15, rung 0: reproduce the QueST/ACT gap on a hard set of ten ML45 training tasks.
 set -euo pipefail
-cd /work/main && . .venv/bin/activate
-HARD=bin-picking,pick-out-of-hole,peg-unplug-side,push-back,coffee-pull,handle-pull-side,soccer,stick-push,push-wall,sweep
+cd "$(dirname "$0")/../.." && . .venv/bin/activate
+. docs/ladder/hard_set.sh
 skillquest collect metaworld --tasks $HARD --demos 50 --obs-keys obs_gt --out data/metaworld-hard --workers 1
 skillquest compare --policies quest,act --data data/metaworld-hard --tasks $HARD \
     --run runs/hard-compare --preset small --steps tokenizer=1000,prior=2000,train=3000 \

@@ -313,7 +313,7 @@ def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> N
     p.add_argument(
         "--env-workers",
         type=_count,
-        default=2,
+        default=EvalConfig.env_workers,
         help="2 (default): two worker processes, each stepping a share of the tasks on its "
         "own core; N: N of them; 1: one worker overlapping the policy's call for the next "
         "group; 0: every env in this process",
@@ -532,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--episodes", type=_positive_int, help="per task (default: the protocol's)")
     r.add_argument("--eval-seed", type=int, default=1)
     r.add_argument("--max-steps", type=_positive_int, help="per episode (default 500)")
-    r.add_argument("--env-workers", type=_count, default=2, help="as for eval")
+    r.add_argument("--env-workers", type=_count, default=EvalConfig.env_workers, help="as for eval")
     r.add_argument("--tasks", help="other training tasks than ML45's (a quick check)")
     r.add_argument("--heldout-tasks", help="other held-out tasks than ML45's five")
     r.add_argument("--demos", type=_positive_int, help="collected per task (default 100)")

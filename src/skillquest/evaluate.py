@@ -199,8 +199,7 @@ def rollout(
                     break
         results, env_steps, env_s = runner.close()
     except BaseException:
-        if hasattr(runner, "terminate"):
-            runner.terminate()
+        runner.terminate()
         raise
     finally:
         policy.reset()

@@ -17,6 +17,7 @@ import json
 import math
 from collections import defaultdict
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,16 @@ from skillquest.policies import load_policy
 from skillquest.policies.base import eval_mode
 from skillquest.serialization import atomic_write_text
 from skillquest.tokenizer import SkillTokenizer
+
+
+def pyplot():
+    """matplotlib.pyplot on the file-only backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 @torch.no_grad()
@@ -83,12 +94,9 @@ def skill_space_figure(
     path: Path,
     seed: int = 0,
 ) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from sklearn.manifold import TSNE
 
+    plt = pyplot()
     cols = min(3, len(groups))
     rows = math.ceil(len(groups) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 4.5 * rows), squeeze=False)
@@ -122,11 +130,7 @@ def skill_space_figure(
 
 
 def _bar_figure(values: dict[str, float], title: str, ylabel: str, path: Path, colours=None):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(6, 0.28 * len(values)), 4))
     ax.bar(range(len(values)), list(values.values()), color=colours)
     ax.set_xticks(range(len(values)), list(values), rotation=90, fontsize=7)
@@ -224,7 +228,7 @@ def analyze_run(
     if heldout_data is not None:
         if not heldout_tasks:
             raise ValueError("give the held-out tasks (--heldout-tasks) with --heldout-data")
-        other = pipeline.replace(run, data_dir=str(heldout_data), tasks=tuple(heldout_tasks))
+        other = replace(run, data_dir=str(heldout_data), tasks=tuple(heldout_tasks))
         heldout = pipeline.load_dataset(other, policy, None)
     return analyze(policy, dataset, out_dir or run_dir / "analysis", heldout, max_windows)
 

@@ -222,6 +222,9 @@ class LocalRunner:
     def close(self) -> tuple[dict[str, list[tuple[bool, int]]], int, float]:
         return self.runner.close()
 
+    def terminate(self) -> None:
+        """Nothing to stop: the envs live in this process."""
+
 
 def _serve(connection: Any, envs: Envs, plan: Plan) -> None:
     """The worker: build the runner here (envs cannot be pickled), then answer calls."""

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from skillquest import pipeline
+from skillquest.analysis.skills import pyplot
 from skillquest.data.collect import CollectConfig, collect
 from skillquest.envs import metaworld as mw
 from skillquest.evaluate import EvalConfig
@@ -80,7 +81,7 @@ class ML45Config:
     tasks: str | None = None
     heldout_tasks: str | None = None
     demos: int | None = None  # collected per task; default the protocol's (100)
-    env_workers: int = 2
+    env_workers: int = EvalConfig.env_workers
     collect_workers: int = 2
     extra: dict[str, Any] = field(default_factory=dict)  # recorded with the report
 
@@ -213,13 +214,18 @@ class ML45:
             _unit(f"collect {name} tasks", lambda f=files: all(p.exists() for p in f),
                   lambda c=config: collect(c))  # fmt: skip
 
-    def _eval_done(self, run_dir: Path, best: bool) -> bool:
+    def _eval_info_path(self, run_dir: Path, best: bool) -> Path | None:
+        """Where the run's evaluation of this experiment's setting is (or will be)."""
         if not (run_dir / "config.json").exists():
-            return False
-        folder = pipeline.eval_folder(
-            run_dir, pipeline.load_run_config(run_dir), self.eval, best_checkpoint=best
+            return None
+        run = pipeline.load_run_config(run_dir)
+        return (
+            pipeline.eval_folder(run_dir, run, self.eval, best_checkpoint=best) / "eval_info.json"
         )
-        return (folder / "eval_info.json").exists()
+
+    def _eval_done(self, run_dir: Path, best: bool) -> bool:
+        path = self._eval_info_path(run_dir, best)
+        return path is not None and path.exists()
 
     def _trained(self, run_dir: Path) -> bool:
         return (run_dir / "policy" / "config.json").exists()
@@ -252,12 +258,8 @@ class ML45:
 
     # ---- report -------------------------------------------------------------------------
     def _latest(self, run_dir: Path, best: bool) -> dict | None:
-        if not self._eval_done(run_dir, best):
-            return None
-        folder = pipeline.eval_folder(
-            run_dir, pipeline.load_run_config(run_dir), self.eval, best_checkpoint=best
-        )
-        return read_json(folder / "eval_info.json")
+        path = self._eval_info_path(run_dir, best)
+        return read_json(path) if path is not None and path.exists() else None
 
     def results(self) -> dict:
         """What has been measured so far, per policy (incomplete units are left out)."""
@@ -386,11 +388,7 @@ def report_markdown(report: dict) -> str:
 
 def figure(results: dict, path: Path) -> None:
     """The paper's two ML45 panels: our bars (standard-error bars over seeds) beside its."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     policies = list(results)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for ax, (title, key, index) in zip(
