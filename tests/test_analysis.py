@@ -68,7 +68,7 @@ def test_analyze_writes_figures_and_per_task_summaries(tmp_path):
 
 
 def test_analyzing_a_folder_that_is_no_run_is_a_clear_error(tmp_path):
-    from skillquest.analysis import analyze_run
+    from skillquest.analysis.skills import analyze_run
 
     with pytest.raises(FileNotFoundError):
         analyze_run(tmp_path / "no-run")

@@ -19,12 +19,11 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from skillquest.data.language import CLIP_MODEL
-from skillquest.evaluate import EvalConfig
+# Only torch-free modules here: `skillquest --help` must not pay for torch.
+from skillquest.configs import INFERENCE_PRECISIONS, EvalConfig, TrainConfig
 from skillquest.policies import POLICIES
-from skillquest.policies.base import INFERENCE_PRECISIONS
 from skillquest.protocols import PROTOCOLS, Protocol, get_protocol
-from skillquest.train import TrainConfig
+from skillquest.tracking import parse_log_to
 
 if TYPE_CHECKING:
     from skillquest.pipeline import RunConfig
@@ -120,8 +119,27 @@ def _add_protocol_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _log_to(text: str) -> tuple[str, ...]:
+    try:
+        return parse_log_to(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _add_log_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--log-to",
+        type=_log_to,
+        default=(),
+        metavar="jsonl,tensorboard,wandb",
+        help="where metrics also go: JSONL files always; TensorBoard (<run>/tensorboard) "
+        "and/or Weights & Biases (offline without a network: WANDB_MODE=offline)",
+    )
+
+
 def _add_train_args(p: argparse.ArgumentParser) -> None:
     _add_protocol_arg(p)
+    _add_log_arg(p)
     p.add_argument(
         "--data", required=True, help="MetaWorld: <task>.hdf5 files; LIBERO: the datasets folder"
     )
@@ -141,7 +159,10 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
         help="or these demos: i,j,k, or 5shot for the authors' LIBERO subset (0,12,24,36,49)",
     )
     p.add_argument("--text-encoder", default="clip", help="LIBERO instructions: clip or hash")
-    p.add_argument("--text-model", default=CLIP_MODEL, help="clip: a hub id or a local folder")
+    p.add_argument(
+        "--text-model",
+        help="clip: a hub id or a local folder (default openai/clip-vit-base-patch32)",
+    )
     length = "N for every stage, or STAGE=N,STAGE=N (QueST: tokenizer, prior)"
     p.add_argument("--steps", type=_per_stage, help=f"optimizer steps: {length}")
     p.add_argument("--epochs", type=_per_stage, help=f"passes over the data: {length}")
@@ -341,6 +362,7 @@ def _eval_config(args: argparse.Namespace) -> EvalConfig:
 
 def _run_config(args: argparse.Namespace) -> RunConfig:
     """What train, finetune and compare share: the data and the observations."""
+    from skillquest.data.language import CLIP_MODEL
     from skillquest.envs.libero import FEWSHOT_DEMOS
     from skillquest.pipeline import RunConfig, resolve_tasks
 
@@ -358,7 +380,7 @@ def _run_config(args: argparse.Namespace) -> RunConfig:
         num_demos=args.demos,
         demo_indices=tuple(int(i) for i in indices.split(",")) if indices else None,
         text_encoder=args.text_encoder,
-        text_model=args.text_model,
+        text_model=args.text_model or CLIP_MODEL,
         protocol=args.protocol,
         overrides=args.overrides,
     )
@@ -458,6 +480,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     e.add_argument("--tasks", default=None, help="default: the run's tasks")
     _add_eval_args(e)
+    _add_log_arg(e)
     e.add_argument(
         "--best-checkpoint",
         action="store_const",
@@ -497,6 +520,18 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--heldout-tasks", help="their tasks, e.g. ml45-test or a,b,c")
     a.add_argument(
         "--max-windows", type=_positive_int, default=20_000, help="windows sampled per dataset"
+    )
+
+    pl = sub.add_parser("plot", help="training curves and success per task of runs, overlaid")
+    pl.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
+    pl.add_argument("--out", help="default <first run>/plots")
+
+    pu = sub.add_parser("push", help="a trained run to the Hugging Face Hub, with a model card")
+    pu.add_argument("--run", required=True, help="a trained run folder")
+    pu.add_argument("--repo-id", required=True, help="owner/name of the Hub model repo")
+    pu.add_argument("--private", action="store_true", help="create the repo private")
+    pu.add_argument(
+        "--local-dir", help="write the repo's files into this folder instead of uploading"
     )
 
     r = sub.add_parser(
@@ -582,7 +617,7 @@ def main(argv: list[str] | None = None) -> int:
                 stages=stages,
                 policy_config=_policy_config(args.policy_config, args.policy),
             )
-            pipeline.train(run, args.run, args.resume)
+            pipeline.train(run, args.run, args.resume, args.log_to)
             say(f"policy saved to {Path(args.run) / 'policy'}")
         elif args.command == "finetune":
             policy = pipeline.load_run_config(args.from_run).policy
@@ -596,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
                 decoder_loss_weight=args.decoder_loss_weight,
                 finetune_decoder=args.finetune_decoder,
             )
-            pipeline.finetune(run, args.run, args.resume)
+            pipeline.finetune(run, args.run, args.resume, args.log_to)
             say(f"policy saved to {Path(args.run) / 'policy'}")
         elif args.command == "eval":
             infos = []
@@ -613,7 +648,9 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 tasks = pipeline.resolve_tasks(saved.suite, args.tasks) if args.tasks else None
                 settings = _policy_config(args.policy_config, saved.policy)
-                infos.append(evaluate(r, _eval_config(run_args), tasks, settings))
+                infos.append(
+                    evaluate(r, _eval_config(run_args), tasks, settings, log_to=args.log_to)
+                )
             say(results_table(infos))
             say(
                 json.dumps(
@@ -646,8 +683,20 @@ def main(argv: list[str] | None = None) -> int:
             )
             experiment.report() if args.report_only else experiment.run()
             say((Path(args.out) / "report.md").read_text())
+        elif args.command == "push":
+            from skillquest import hub
+
+            if args.local_dir:
+                say(hub.hub_folder(args.run, args.local_dir, args.repo_id))
+            else:
+                say(hub.push(args.run, args.repo_id, args.private))
+        elif args.command == "plot":
+            from skillquest.analysis.curves import plot_runs
+
+            for path in plot_runs(args.run, args.out or Path(args.run[0]) / "plots"):
+                say(path)
         elif args.command == "analyze":
-            from skillquest.analysis import analyze_run
+            from skillquest.analysis.skills import analyze_run
 
             heldout = tuple(task_set(args.heldout_tasks)) if args.heldout_tasks else None
             out = args.out or Path(args.run) / "analysis"
@@ -671,11 +720,18 @@ def main(argv: list[str] | None = None) -> int:
                 )
             args = _apply_protocol(args, "eval", EVAL_DEFAULTS)
             summary = pipeline.compare(
-                runs, args.run, _eval_config(args), args.resume, args.latency_repeats
+                runs, args.run, _eval_config(args), args.resume, args.latency_repeats, args.log_to
             )
             say((Path(args.run) / "comparison.md").read_text())
             say(json.dumps({n: r["mean_task_pc_success"] for n, r in summary["runs"].items()}))
-    except (FileNotFoundError, FileExistsError, KeyError, ValueError, ArithmeticError) as err:
+    except (
+        FileNotFoundError,
+        FileExistsError,
+        KeyError,
+        ValueError,
+        ArithmeticError,
+        ImportError,
+    ) as err:
         print(f"skillquest {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -21,44 +21,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from skillquest.configs import EvalConfig
 from skillquest.data.collect import episode_seed
 from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
 from skillquest.envs.episodes import Envs, GroupState, Plan, make_runner
-from skillquest.policies.base import INFERENCE_PRECISIONS, Policy, eval_mode
+from skillquest.policies.base import Policy, eval_mode
 from skillquest.serialization import atomic_write_text
-
-
-@dataclass
-class EvalConfig:
-    episodes: int = 50  # per task (the paper: 50)
-    seed: int = 1  # MetaWorld layouts (LIBERO starts from its shipped initial states)
-    max_steps: int | None = None  # None: the suite's (MetaWorld 500, LIBERO 600)
-    envs_per_task: int = 10  # episodes of a task that run at the same time
-    max_envs: int = 50  # envs alive at once, over all tasks (memory: LIBERO envs are big)
-    videos: int = 0  # mp4 of the first episodes per task, when the policy sees a camera
-    # The envs in `env_groups` groups stepped in turn. env_workers 0: in this process; 1: in
-    # a worker process, one group's env steps overlapping the policy's call for the next
-    # (same episodes as 0); N > 1: N workers, each stepping a share of the tasks on its own
-    # core (other episodes: results depend on N, and the eval folder says N). Default 2:
-    # 1.4-1.6x the env steps/s of one process on two cores (benchmarks/eval_speed.py).
-    env_groups: int = 1
-    env_workers: int = 2
-    # Weights the policy acts with: fp32 (exact), bf16 or int8 (Policy.for_inference).
-    inference_precision: str = "fp32"
-
-    def __post_init__(self) -> None:
-        for name in ("episodes", "envs_per_task", "max_envs", "env_groups"):
-            value = getattr(self, name)
-            if value < 1:
-                raise ValueError(f"EvalConfig.{name} must be at least 1, got {value}")
-        if self.env_workers < 0 or self.videos < 0:
-            raise ValueError("EvalConfig: env_workers and videos must be at least 0")
-        if self.inference_precision not in INFERENCE_PRECISIONS:
-            raise ValueError(
-                f"EvalConfig.inference_precision must be one of {INFERENCE_PRECISIONS}, "
-                f"got {self.inference_precision!r}"
-            )
 
 
 @dataclass

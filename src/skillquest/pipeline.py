@@ -18,7 +18,7 @@ import fcntl
 import hashlib
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -41,8 +41,10 @@ from skillquest.evaluate import (
     rollout,
     write_report,
 )
-from skillquest.policies import Policy, load_policy, make_policy, policy_config
+from skillquest.policies import load_policy, make_policy, policy_config
+from skillquest.policies.base import Policy
 from skillquest.serialization import atomic_write_text, config_from_dict, read_json
+from skillquest.tracking import Tracker
 from skillquest.train import TrainConfig, Trainer, complete_checkpoints, process_state
 
 
@@ -230,8 +232,21 @@ def load_run_config(run_dir: str | Path) -> RunConfig:
         raise ValueError(f"{path}: {e}") from e
 
 
+def run_tracker(run_dir: Path, run: RunConfig, log_to: Sequence[str]) -> Tracker:
+    """The run's TensorBoard / W&B logging (skillquest.tracking) on the main process of a
+    launch; a tracker that does nothing elsewhere and when `log_to` names no backend."""
+    backends = log_to if process_state().is_main_process else ()
+    return Tracker(run_dir, backends, {"run": asdict(run)})
+
+
 def _run_stage(
-    policy: Policy, stage: str, run: RunConfig, dataset: DemoDataset, run_dir: Path, resume: bool
+    policy: Policy,
+    stage: str,
+    run: RunConfig,
+    dataset: DemoDataset,
+    run_dir: Path,
+    resume: bool,
+    tracker: Tracker,
 ) -> None:
     if stage not in run.stages:
         raise ValueError(
@@ -239,7 +254,7 @@ def _run_stage(
             f"(given: {sorted(run.stages)})"
         )
     policy.set_stage(stage)
-    Trainer(policy, dataset, run.stages[stage], run_dir / stage).run(resume=resume)
+    Trainer(policy, dataset, run.stages[stage], run_dir / stage, tracker=tracker).run(resume)
 
 
 def save_policy(policy: Policy, run_dir: Path) -> None:
@@ -249,13 +264,17 @@ def save_policy(policy: Policy, run_dir: Path) -> None:
     state.wait_for_everyone()
 
 
-def train(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
+def train(
+    run: RunConfig, run_dir: str | Path, resume: bool = False, log_to: Sequence[str] = ()
+) -> Policy:
     """Every training stage of the policy in order (QueST: tokenizer, then prior with the
-    tokenizer frozen); saves runs/<name>/policy."""
-    return _train(run, Path(run_dir), resume)[0]
+    tokenizer frozen); saves runs/<name>/policy. `log_to`: tensorboard and/or wandb."""
+    return _train(run, Path(run_dir), resume, log_to)[0]
 
 
-def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDataset]:
+def _train(
+    run: RunConfig, run_dir: Path, resume: bool, log_to: Sequence[str] = ()
+) -> tuple[Policy, DemoDataset]:
     bench = lb if run.is_libero else mw
     shapes = {k: bench.obs_shape(k, run.image_size) for k in run.obs_keys}
     # An unknown policy or a bad field of its config is refused before anything is written.
@@ -276,13 +295,16 @@ def _train(run: RunConfig, run_dir: Path, resume: bool) -> tuple[Policy, DemoDat
         )
         dataset = load_dataset(run, policy, embs)
         policy.set_obs_stats(dataset.obs_stats())
-    for stage in policy.training_stages:
-        _run_stage(policy, stage, run, dataset, run_dir, resume)
+    with run_tracker(run_dir, run, log_to) as tracker:
+        for stage in policy.training_stages:
+            _run_stage(policy, stage, run, dataset, run_dir, resume, tracker)
     save_policy(policy, run_dir)
     return policy, dataset
 
 
-def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Policy:
+def finetune(
+    run: RunConfig, run_dir: str | Path, resume: bool = False, log_to: Sequence[str] = ()
+) -> Policy:
     """Few-shot: the policy of a pretrained run on a few demos of new tasks (QueST: the prior
     and the decoder). Observation keys and statistics stay those of the pretrained policy."""
     if run.finetune_from is None:
@@ -311,7 +333,8 @@ def finetune(run: RunConfig, run_dir: str | Path, resume: bool = False) -> Polic
     check_files(demo_files(run), run.obs_keys)
     with started(run, run_dir, resume):
         dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
-    _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume)
+    with run_tracker(run_dir, run, log_to) as tracker:
+        _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume, tracker)
     save_policy(policy, run_dir)
     return policy
 
@@ -378,12 +401,15 @@ def evaluate_run(
     config: EvalConfig,
     tasks: tuple[str, ...] | None = None,
     policy_config: dict[str, Any] | None = None,
+    log_to: Sequence[str] = (),
 ) -> dict:
     run = load_run_config(run_dir)
     policy = with_inference_settings(load_policy(Path(run_dir) / "policy"), policy_config)
     out = eval_folder(run_dir, run, config, tasks, policy_config)
     info = evaluate_policy(policy, run, Path(run_dir), config, tasks, out)
     _mark_latest(out)
+    with run_tracker(Path(run_dir), run, log_to) as tracker:
+        tracker.log_eval(out.name, info, out / "videos")
     return info
 
 
@@ -411,6 +437,7 @@ def evaluate_checkpoints(
     config: EvalConfig,
     tasks: tuple[str, ...] | None = None,
     policy_config: dict[str, Any] | None = None,
+    log_to: Sequence[str] = (),
 ) -> dict:
     """Evaluate every checkpoint of a run's last stage; eval_info of the best one, with
     each checkpoint's mean success under `checkpoints` (the paper's few-shot reporting:
@@ -439,6 +466,8 @@ def evaluate_checkpoints(
     if process_state().is_main_process:
         write_report(info, folder)
     _mark_latest(folder)
+    with run_tracker(run_dir, run, log_to) as tracker:
+        tracker.log_eval(folder.name, info, folder / "checkpoints" / best / "videos")
     return info
 
 
@@ -454,6 +483,7 @@ def compare(
     config: EvalConfig,
     resume: bool = False,
     latency_repeats: int = 50,
+    log_to: Sequence[str] = (),
 ) -> dict:
     """Train every run (out/<name>), evaluate each on the same seeds and episodes, time
     one chunk at batch 1 on this machine; writes out/comparison.json and .md."""
@@ -461,8 +491,8 @@ def compare(
     infos, results = {}, {}
     for name, run in runs.items():
         run_dir = out / name
-        policy, dataset = _train(run, run_dir, resume)
-        infos[name] = evaluate_run(run_dir, config)
+        policy, dataset = _train(run, run_dir, resume, log_to)
+        infos[name] = evaluate_run(run_dir, config, log_to=log_to)
         one = dataset.batch(torch.tensor([0]))
         last = {s: last_metrics(run_dir, s) for s in policy.training_stages}
         results[name] = {

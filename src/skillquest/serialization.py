@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import tempfile
 import types
 import typing
@@ -123,6 +124,26 @@ def atomic_write_text(path: Path, text: str) -> None:
         raise
 
 
+def pretrained_dir(name_or_path: str | os.PathLike[str]) -> Path:
+    """A saved model's folder: a local folder, else a Hugging Face Hub repo id (`owner/name`)
+    resolved through huggingface_hub's cache (fetched when it is not there yet)."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    text = str(name_or_path)
+    if not re.fullmatch(r"[\w-][\w.-]*/[\w.-]+", text):
+        raise FileNotFoundError(f"{text} does not exist (and is no Hub repo id, owner/name)")
+    from huggingface_hub import snapshot_download
+
+    try:
+        return Path(snapshot_download(text))
+    except Exception as e:  # offline and not cached, no such repo, no access, ...
+        raise FileNotFoundError(
+            f"{text} is not a local folder, and the Hub repo {text} cannot be had: "
+            f"{type(e).__name__}: {e}"
+        ) from e
+
+
 def load_weights(module: torch.nn.Module, path: Path) -> None:
     """Load a safetensors file into `module` (strict); a truncated or foreign file is an
     error that names it."""
@@ -160,7 +181,7 @@ class PretrainedMixin:
 
     @classmethod
     def load_config(cls, directory: str | os.PathLike[str]) -> Any:
-        path = Path(directory) / CONFIG_NAME
+        path = pretrained_dir(directory) / CONFIG_NAME
         if not path.is_file():
             raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a saved {cls.__name__}")
         meta = read_json(path)
@@ -172,6 +193,8 @@ class PretrainedMixin:
     def from_pretrained(
         cls, directory: str | os.PathLike[str], device: str | torch.device = "cpu"
     ) -> Self:
+        """From a folder `save_pretrained` wrote, or a Hub repo id (`skillquest push`)."""
+        directory = pretrained_dir(directory)
         config = cls.load_config(directory)
         weights = Path(directory) / WEIGHTS_NAME
         if not weights.is_file():

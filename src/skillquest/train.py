@@ -30,59 +30,20 @@ import sys
 import tempfile
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
 
 import torch
 from accelerate import Accelerator, PartialState
 from accelerate.utils import gather_object, send_to_device
 from tqdm import tqdm
 
+from skillquest.configs import TrainConfig
 from skillquest.data.augmentation import ImageAugmentation, camera_keys
 from skillquest.data.dataset import DemoDataset
 from skillquest.policies.base import Policy, select_rows
 from skillquest.serialization import atomic_write_text, load_weights
-
-
-@dataclass
-class TrainConfig:
-    # The authors' values: 100 epochs, batch 128, AdamW 1e-4 (wd 1e-4), cosine to 1e-5, clip 100.
-    steps: int = 10_000  # ignored when `epochs` is given
-    epochs: int | None = None  # passes over the dataset's windows
-    batch_size: int = 128
-    lr: float = 1e-4
-    min_lr: float = 1e-5
-    weight_decay: float = 1e-4
-    warmup_steps: int = 0
-    grad_clip: float = 100.0
-    seed: int = 0
-    log_every: int = 50
-    checkpoint_every: int = 1_000
-    keep_checkpoints: int = 2
-    # Instead: this many evenly spaced checkpoints, all kept (the paper's few-shot reporting
-    # takes the best of 10).
-    num_checkpoints: int | None = None
-    # auto: bf16 autocast where the hardware runs it fast (CPUs with AMX or AVX-512 bf16, GPUs
-    # with bf16), fp32 elsewhere | no | bf16 | fp16 (fp16 with loss scaling; GPUs)
-    mixed_precision: str = "auto"
-    gradient_accumulation: int = 1  # micro-batches per optimizer step and process
-    # Colour jitter + random shift of camera observations (skillquest.data.augmentation);
-    # no effect on policies without cameras.
-    augmentation: bool = True
-
-    def __post_init__(self) -> None:
-        positive = ["batch_size", "log_every", "checkpoint_every", "keep_checkpoints"]
-        positive += ["gradient_accumulation"] + (["epochs"] if self.epochs is not None else [])
-        positive += ["steps"] if self.epochs is None else []
-        for name in positive:
-            value = getattr(self, name)
-            if value < 1:
-                raise ValueError(f"TrainConfig.{name} must be at least 1, got {value}")
-        if self.num_checkpoints is not None and self.num_checkpoints < 1:
-            raise ValueError("TrainConfig.num_checkpoints must be at least 1")
-        if not (self.lr > 0 and self.grad_clip > 0 and self.warmup_steps >= 0):
-            raise ValueError("TrainConfig: need lr > 0, grad_clip > 0 and warmup_steps >= 0")
+from skillquest.tracking import Tracker
 
 
 def _cpu_only() -> bool:
@@ -166,8 +127,11 @@ class Trainer:
         config: TrainConfig,
         stage_dir: str | Path,
         accelerator: Accelerator | None = None,
+        tracker: Tracker | None = None,
     ) -> None:
+        """`tracker`: where the logged rows also go (TensorBoard, W&B; skillquest.tracking)."""
         self.accelerator = accelerator or Accelerator(cpu=_cpu_only())
+        self.tracker = tracker or Tracker(stage_dir)
         device = self.accelerator.device.type
         config = replace(config, mixed_precision=resolve_precision(config.mixed_precision, device))
         shares = self.accelerator.num_processes * config.gradient_accumulation
@@ -408,10 +372,12 @@ class Trainer:
             print(f"{self.dir.name}: mixed precision {c.mixed_precision} on {acc.device.type}")
         # A stage already at its end (a resumed, finished run) needs no targets.
         self.targets = self.frozen_targets() if self.step < c.steps else {}
-        writer = _tensorboard(self.dir) if main else None
+        if main:
+            self.tracker.start_stage(self.dir.name, self.step)
         log = open(self.dir / "metrics.jsonl", "a") if main else nullcontext()  # noqa: SIM115
         self.model.train()
         start, before = time.perf_counter(), self.elapsed_s
+        last_log = (self.step, before)  # for the throughput of each logged interval
         bar = tqdm(
             total=c.steps, initial=self.step, desc=self.dir.name, unit="step", disable=not main
         )
@@ -429,25 +395,16 @@ class Trainer:
                 bar.update(1)
                 if self.step % c.log_every == 0 or self.step == c.steps:
                     metrics = self.mean_over_processes(metrics)
+                    steps, seconds = self.step - last_log[0], self.elapsed_s - last_log[1]
+                    metrics["samples_per_s"] = steps * c.batch_size / max(seconds, 1e-9)
+                    last_log = (self.step, self.elapsed_s)
                     if main:
                         row = {"step": self.step, "time_s": round(self.elapsed_s, 2)}
                         row.update({k: round(v, 6) for k, v in metrics.items()})
                         log.write(json.dumps(row) + "\n")
                         log.flush()
                         bar.set_postfix(loss=f"{metrics['loss']:.4f}")
-                        if writer is not None:
-                            for k, v in metrics.items():
-                                writer.add_scalar(k, v, self.step)
+                        self.tracker.log_metrics(self.dir.name, self.step, metrics)
                 if self.step % c.checkpoint_every == 0 or self.step == c.steps:
                     self.save_checkpoint()
-        if writer is not None:
-            writer.close()
         return self.policy
-
-
-def _tensorboard(directory: Path) -> Any:
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional
-        return None
-    return SummaryWriter(str(directory / "tensorboard"))

@@ -1,5 +1,6 @@
-"""What a run learned: the skill space, codebook usage, reconstruction per task, figures."""
+"""What a run learned: the skill space, codebook usage and reconstruction per task
+(`skills`), training curves and success per task (`curves`), figures (`figures`).
 
-from skillquest.analysis.skills import analyze, analyze_run
-
-__all__ = ["analyze", "analyze_run"]
+The modules are imported one by one (`skillquest.analysis.skills`), so that plotting curves
+does not load torch.
+"""

@@ -25,21 +25,12 @@ import torch
 from tqdm import tqdm
 
 from skillquest import pipeline
+from skillquest.analysis.figures import pyplot
 from skillquest.data.dataset import DemoDataset
 from skillquest.policies import load_policy
 from skillquest.policies.base import eval_mode
 from skillquest.serialization import atomic_write_text
 from skillquest.tokenizer import SkillTokenizer
-
-
-def pyplot():
-    """matplotlib.pyplot on the file-only backend (no display needed)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 @torch.no_grad()

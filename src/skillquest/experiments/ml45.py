@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from skillquest import pipeline
-from skillquest.analysis.skills import pyplot
+from skillquest.analysis.figures import pyplot
 from skillquest.data.collect import CollectConfig, collect
 from skillquest.envs import metaworld as mw
 from skillquest.evaluate import EvalConfig

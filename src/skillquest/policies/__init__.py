@@ -1,31 +1,46 @@
 """Policies: one module per policy behind the interface in `base`, and their registry.
 
-A new policy is a module here plus one line in `POLICIES`: the trainer, the evaluator and
-the CLI find it by name.
+A new policy is a module here plus one line in `_MODULES`: the trainer, the evaluator and
+the CLI find it by name. A policy's module is imported when it is first looked up, so that
+listing the names (the CLI's choices) costs no torch import.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from skillquest.policies.act import ACTPolicy, act_config
-from skillquest.policies.base import Policy
-from skillquest.policies.diffusion import DiffusionPolicy, diffusion_config
-from skillquest.policies.quest import QuestPolicy, quest_config
-from skillquest.policies.resnet_t import ResNetTPolicy, resnet_t_config
-from skillquest.policies.vqbet import VQBeTPolicy, vqbet_config
-from skillquest.serialization import CONFIG_NAME, read_json
+if TYPE_CHECKING:
+    from skillquest.policies.base import Policy
 
-# name -> (class, config builder: (preset, action_dim, obs_shapes, **fields) -> config)
-POLICIES: dict[str, tuple[type[Policy], Callable[..., Any]]] = {
-    "act": (ACTPolicy, act_config),
-    "diffusion": (DiffusionPolicy, diffusion_config),
-    "quest": (QuestPolicy, quest_config),
-    "resnet_t": (ResNetTPolicy, resnet_t_config),
-    "vqbet": (VQBeTPolicy, vqbet_config),
+# name -> (module, policy class, config builder: (preset, action_dim, obs_shapes, **fields))
+_MODULES = {
+    "act": ("act", "ACTPolicy", "act_config"),
+    "diffusion": ("diffusion", "DiffusionPolicy", "diffusion_config"),
+    "quest": ("quest", "QuestPolicy", "quest_config"),
+    "resnet_t": ("resnet_t", "ResNetTPolicy", "resnet_t_config"),
+    "vqbet": ("vqbet", "VQBeTPolicy", "vqbet_config"),
 }
+
+
+class _Registry(Mapping[str, tuple["type[Policy]", Callable[..., Any]]]):
+    """name -> (policy class, config builder), each module imported on first lookup."""
+
+    def __getitem__(self, name: str) -> tuple[type[Policy], Callable[..., Any]]:
+        module, cls, builder = _MODULES[name]
+        loaded = importlib.import_module(f"skillquest.policies.{module}")
+        return getattr(loaded, cls), getattr(loaded, builder)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(_MODULES)
+
+    def __len__(self) -> int:
+        return len(_MODULES)
+
+
+POLICIES = _Registry()
 
 
 def policy_config(
@@ -44,8 +59,11 @@ def make_policy(
 
 
 def load_policy(directory: str | Path) -> Policy:
-    """Whatever policy `save_pretrained` wrote to `directory`."""
-    path = Path(directory) / CONFIG_NAME
+    """Whatever policy `save_pretrained` wrote to `directory` (or a Hub repo id holds)."""
+    from skillquest.serialization import CONFIG_NAME, pretrained_dir, read_json
+
+    directory = pretrained_dir(directory)
+    path = directory / CONFIG_NAME
     if not path.is_file():
         raise FileNotFoundError(f"no {CONFIG_NAME} in {directory}: not a saved policy")
     model = read_json(path).get("model")
@@ -55,4 +73,4 @@ def load_policy(directory: str | Path) -> Policy:
     return classes[model].from_pretrained(directory)
 
 
-__all__ = ["POLICIES", "Policy", "load_policy", "make_policy", "policy_config"]
+__all__ = ["POLICIES", "load_policy", "make_policy", "policy_config"]

@@ -22,13 +22,11 @@ import torch
 from torch import Tensor, nn
 from torch.ao.quantization import quantize_dynamic
 
+from skillquest.configs import INFERENCE_PRECISIONS
 from skillquest.nn import Transformer
 from skillquest.serialization import PretrainedMixin
 
 Batch = Mapping[str, Any]
-
-# Weights a policy can act with (`Policy.for_inference`): fp32 is exact, the others faster.
-INFERENCE_PRECISIONS = ("fp32", "bf16", "int8")
 
 
 @dataclass
