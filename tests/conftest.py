@@ -75,8 +75,8 @@ def assert_executes_chunks_in_order(policy, batch: dict, steps: int) -> None:
     torch.manual_seed(0)
     chunk = policy.predict_action_chunk(batch)
     calls = []
-    original = policy.predict_action_chunk
-    policy.predict_action_chunk = lambda b, **kw: calls.append(1) or original(b, **kw)
+    original = policy.predict_chunk
+    policy.predict_chunk = lambda b, **kw: calls.append(1) or original(b, **kw)
     torch.manual_seed(0)
     policy.reset()
     actions = [policy.select_action(batch) for _ in range(steps)]

@@ -133,13 +133,13 @@ def test_reset_of_some_rows_replans_only_those():
     policy.reset()
     first = policy.select_action(batch)
     sizes = []
-    original = policy.predict_action_chunk
+    original = policy.predict_chunk
 
     def spy(sub, **kwargs):
         sizes.append(sub["task_id"].shape[0])
         return original(sub, **kwargs)
 
-    policy.predict_action_chunk = spy
+    policy.predict_chunk = spy
     policy.reset(torch.tensor([False, True, False]))
     second = policy.select_action(batch)
     assert sizes == [1]

@@ -146,7 +146,7 @@ class ACTPolicy(Policy):
         return loss, {"loss": loss.item(), "l1": l1.item(), "kl": kl.item()}
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: Batch) -> Tensor:
+    def predict_chunk(self, batch: Batch) -> Tensor:
         """The chunk for the prior's mean style, z = 0: (B, chunk_size, A)."""
         b = first_tensor(batch).shape[0]
         z = self.queries.new_zeros(b, self.config.latent_dim)

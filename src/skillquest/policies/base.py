@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 from abc import ABC, abstractmethod
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -29,8 +29,19 @@ from skillquest.serialization import PretrainedMixin
 Batch = Mapping[str, Any]
 
 
+@dataclass(kw_only=True)
+class ActionRange:
+    """Per-dimension range of the training data's actions (every policy's config has it).
+    Unset (MetaWorld, LIBERO: actions already in [-1, 1]) the policy learns the actions as
+    they are; set (`Policy.set_action_range`) it learns them scaled to [-1, 1], the range
+    QueST's FSQ and the baselines' squashed heads assume, and acts in the data's units."""
+
+    action_min: tuple[float, ...] | None = None
+    action_max: tuple[float, ...] | None = None
+
+
 @dataclass
-class PolicyInputs:
+class PolicyInputs(ActionRange):
     """The fields every baseline's config starts with: what it acts on and how the task
     is given (`num_tasks` for a learned embedding per task id, or `task_emb_dim`)."""
 
@@ -160,12 +171,53 @@ class Policy(PretrainedMixin, nn.Module, ABC):
     def forward(self, batch: Batch) -> tuple[Tensor, dict[str, float]]: ...
 
     @abstractmethod
-    def predict_action_chunk(self, batch: Batch) -> Tensor: ...
+    def predict_chunk(self, batch: Batch, *args: Any, **kwargs: Any) -> Tensor:
+        """(B, T, A) actions in the policy's own units (scaled to [-1, 1] when the config
+        has an action range): what each policy implements."""
+
+    def predict_action_chunk(self, batch: Batch, *args: Any, **kwargs: Any) -> Tensor:
+        """(B, T, A) actions in the data's units: `predict_chunk`, unnormalized."""
+        return self.unnormalize_actions(self.predict_chunk(batch, *args, **kwargs))
 
     def plan_actions(self, batch: Batch) -> Tensor:
-        """The T_a actions to execute from a fresh chunk, (B, T_a, A). Policies that can
-        compute only those (e.g. with a causal decoder) override this."""
-        return self.predict_action_chunk(batch)[:, : self.execution_horizon]
+        """The T_a actions to execute from a fresh chunk, (B, T_a, A), in the policy's own
+        units. Policies that can compute only those (e.g. with a causal decoder) override
+        this."""
+        return self.predict_chunk(batch)[:, : self.execution_horizon]
+
+    def set_action_range(self, low: Sequence[float], high: Sequence[float]) -> None:
+        """Learn actions scaled from the data's [low, high] per dimension to [-1, 1] (see
+        `ActionRange`); saved with the config. Before training: the dataset's actions are
+        normalized with `normalize_actions`."""
+        if len(low) != len(high) or any(lo > hi for lo, hi in zip(low, high, strict=True)):
+            raise ValueError(f"action range: need low <= high per dimension, got {low}, {high}")
+        self.config.action_min = tuple(float(v) for v in low)
+        self.config.action_max = tuple(float(v) for v in high)
+
+    def _action_scale(self, actions: Tensor) -> tuple[Tensor, Tensor]:
+        c = self.config
+        if len(c.action_min) != actions.shape[-1]:
+            raise ValueError(
+                f"the action range has {len(c.action_min)} dimensions, the actions "
+                f"{actions.shape[-1]}"
+            )
+        low = torch.tensor(c.action_min, dtype=actions.dtype, device=actions.device)
+        high = torch.tensor(c.action_max, dtype=actions.dtype, device=actions.device)
+        return low, (high - low).clamp_min(1e-6)  # a constant dimension maps to -1
+
+    def normalize_actions(self, actions: Tensor) -> Tensor:
+        """Data units → the policy's ([-1, 1] over the action range); unchanged without one."""
+        if self.config.action_min is None:
+            return actions
+        low, span = self._action_scale(actions)
+        return 2 * (actions - low) / span - 1
+
+    def unnormalize_actions(self, actions: Tensor) -> Tensor:
+        """The inverse of `normalize_actions`."""
+        if self.config.action_min is None:
+            return actions
+        low, span = self._action_scale(actions)
+        return (actions + 1) / 2 * span + low
 
     def reset(self, rows: Tensor | None = None) -> None:
         """Drop the queued actions of all rows, or only of `rows` (bool mask or indices),
@@ -204,7 +256,7 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         if replan.any():
             rows = replan.nonzero().squeeze(1)
             sub = batch if len(rows) == b else select_rows(batch, rows.to(first.device))
-            chunk = self.plan_actions(sub)
+            chunk = self.unnormalize_actions(self.plan_actions(sub))
             if self._queue is None:
                 self._queue = chunk.new_zeros(b, *chunk.shape[1:])
             self._queue[rows.to(chunk.device)] = chunk

@@ -219,9 +219,7 @@ class DiffusionPolicy(Policy):
                 b_ema.copy_(b)
 
     @torch.no_grad()
-    def predict_action_chunk(
-        self, batch: Batch, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def predict_chunk(self, batch: Batch, generator: torch.Generator | None = None) -> Tensor:
         """DDIM sampling with the EMA weights: (B, horizon, A)."""
         c = self.config
         cond = self.condition(batch, ema=True)

@@ -142,9 +142,7 @@ class ResNetTPolicy(Policy):
         return nll, {"loss": nll.item(), "nll": nll.item()}
 
     @torch.no_grad()
-    def predict_action_chunk(
-        self, batch: Batch, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def predict_chunk(self, batch: Batch, generator: torch.Generator | None = None) -> Tensor:
         """One action per row, (B, 1, A)."""
         action = self.head.sample(self.features(batch), self.config.greedy, generator)
         return action[:, None]

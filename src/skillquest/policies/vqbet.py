@@ -201,9 +201,7 @@ class VQBeTPolicy(Policy):
         return loss, metrics
 
     @torch.no_grad()
-    def predict_action_chunk(
-        self, batch: Batch, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def predict_chunk(self, batch: Batch, generator: torch.Generator | None = None) -> Tensor:
         """Sampled (or, greedy, the most likely) codes, decoded, plus their offsets."""
         logits, offsets = self.heads(batch)
         greedy = self.config.greedy

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from skillquest.policies.base import ActionRange
 from skillquest.serialization import config_from_dict, config_from_preset
 from skillquest.tokenizer import TokenizerConfig
 
@@ -13,7 +14,7 @@ STAGES: tuple[Stage, ...] = ("tokenizer", "prior", "finetune")
 
 
 @dataclass
-class QuestConfig:
+class QuestConfig(ActionRange):
     """Everything that defines a QueST policy; the defaults are the paper's.
 
     `obs_shapes` maps each observation key to its shape: (D,) for a low-dimensional vector,

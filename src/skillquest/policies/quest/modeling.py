@@ -153,7 +153,7 @@ class QuestPolicy(Policy):
         return tokens, logits, obs_emb
 
     @torch.no_grad()
-    def predict_action_chunk(
+    def predict_chunk(
         self, batch: Batch, generator: torch.Generator | None = None, steps: int | None = None
     ) -> Tensor:
         """Sample skill tokens and decode them: (B, T, A), or the first `steps` actions."""
@@ -162,4 +162,4 @@ class QuestPolicy(Policy):
 
     def plan_actions(self, batch: Batch) -> Tensor:
         # The causal decoder gives the first T_a actions without decoding the other T - T_a.
-        return self.predict_action_chunk(batch, steps=self.execution_horizon)
+        return self.predict_chunk(batch, steps=self.execution_horizon)
