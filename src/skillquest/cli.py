@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 TRAIN_DEFAULTS: dict[str, Any] = {
     "suite": "metaworld",
     "tasks": None,
-    "obs_keys": "obs_gt",
+    "obs_keys": None,  # obs_gt; LeRobot data: its observation and video features
     "image_size": 128,
     "demos": None,
     "demo_indices": None,
@@ -141,16 +141,31 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     _add_protocol_arg(p)
     _add_log_arg(p)
     p.add_argument(
-        "--data", required=True, help="MetaWorld: <task>.hdf5 files; LIBERO: the datasets folder"
+        "--data",
+        required=True,
+        help="MetaWorld: <task>.hdf5 files; LIBERO: the datasets folder; LeRobot: the dataset "
+        "folder or Hub repo id",
+    )
+    p.add_argument(
+        "--data-format",
+        choices=["hdf5", "lerobot"],
+        default="hdf5",
+        help="hdf5 (MetaWorld, LIBERO; default) or lerobot (a LeRobotDataset v3.0 / v2.1)",
     )
     p.add_argument("--suite", help="metaworld, or libero_90, libero_10, … (default metaworld)")
-    p.add_argument("--tasks", help="MetaWorld: ml45, ml45-test, mt50; LIBERO: all; or a,b,c")
+    p.add_argument(
+        "--tasks",
+        help="MetaWorld: ml45, ml45-test, mt50; LIBERO: all; or a,b,c; LeRobot: all "
+        "(default) or task indices i,j",
+    )
     # --run-dir: the spelling torchrun lets through (it reads --run as its --run-path).
     p.add_argument(
         "--run", "--run-dir", dest="run", required=True, help="run folder to create (or resume)"
     )
     p.add_argument(
-        "--obs-keys", help="comma-separated (default obs_gt; finetune: the pretrained run's)"
+        "--obs-keys",
+        help="comma-separated (default obs_gt; LeRobot: feature names, default every "
+        "observation.* and video feature; finetune: the pretrained run's)",
     )
     p.add_argument("--image-size", type=_positive_int, help="of camera images (default 128)")
     p.add_argument("--demos", type=_positive_int, help="demos per task (default: all)")
@@ -340,6 +355,12 @@ def _add_eval_args(p: argparse.ArgumentParser, seed_option: str = "--seed") -> N
         "group; 0: every env in this process",
     )
     p.add_argument(
+        "--windows",
+        type=_positive_int,
+        default=EvalConfig.windows,
+        help="LeRobot runs (no simulator): action error on this many windows per task",
+    )
+    p.add_argument(
         "--inference-precision",
         choices=INFERENCE_PRECISIONS,
         default="fp32",
@@ -357,6 +378,7 @@ def _eval_config(args: argparse.Namespace) -> EvalConfig:
         env_groups=args.env_groups,
         env_workers=args.env_workers,
         inference_precision=args.inference_precision,
+        windows=args.windows,
     )
 
 
@@ -366,16 +388,34 @@ def _run_config(args: argparse.Namespace) -> RunConfig:
     from skillquest.envs.libero import FEWSHOT_DEMOS
     from skillquest.pipeline import RunConfig, resolve_tasks
 
-    if args.tasks is None:
-        raise ValueError("give the tasks (--tasks) or a protocol (--protocol)")
     indices = args.demo_indices
     if indices == "5shot":
         indices = ",".join(map(str, FEWSHOT_DEMOS))
+    obs_keys = args.obs_keys
+    if args.data_format == "lerobot":
+        from skillquest.data import lerobot
+
+        every = lerobot.dataset_tasks(args.data)
+        if args.tasks in (None, "all"):
+            tasks = tuple(every)
+        else:
+            chosen = [int(i) for i in args.tasks.split(",")]
+            if not all(0 <= i < len(every) for i in chosen):
+                raise ValueError(f"--tasks: task indices in 0..{len(every) - 1}, got {chosen}")
+            tasks = tuple(every[i] for i in chosen)
+        if obs_keys is None:
+            info = lerobot.read_info(lerobot.resolve_root(args.data))
+            obs_keys = ",".join(lerobot.default_obs_features(info))
+    elif args.tasks is None:
+        raise ValueError("give the tasks (--tasks) or a protocol (--protocol)")
+    else:
+        tasks = resolve_tasks(args.suite, args.tasks)
     return RunConfig(
         data_dir=args.data,
-        tasks=resolve_tasks(args.suite, args.tasks),
+        tasks=tasks,
         suite=args.suite,
-        obs_keys=tuple(args.obs_keys.split(",")),
+        obs_keys=tuple((obs_keys or "obs_gt").split(",")),
+        data_format=args.data_format,
         image_size=args.image_size,
         num_demos=args.demos,
         demo_indices=tuple(int(i) for i in indices.split(",")) if indices else None,
@@ -651,12 +691,18 @@ def main(argv: list[str] | None = None) -> int:
                 infos.append(
                     evaluate(r, _eval_config(run_args), tasks, settings, log_to=args.log_to)
                 )
-            say(results_table(infos))
-            say(
-                json.dumps(
-                    {r: i["overall"]["pc_success"] for r, i in zip(args.run, infos, strict=True)}
-                )
-            )
+            if any(i.get("mode") == "offline" for i in infos):  # data without a simulator
+                from skillquest.evaluate import errors_table
+
+                for r, info in zip(args.run, infos, strict=True):
+                    say(f"{r}:\n{errors_table(info)}")
+                say(json.dumps({r: i["overall"] for r, i in zip(args.run, infos, strict=True)}))
+            else:
+                say(results_table(infos))
+                overall = {
+                    r: i["overall"]["pc_success"] for r, i in zip(args.run, infos, strict=True)
+                }
+                say(json.dumps(overall))
         elif args.command == "reproduce":
             from skillquest.experiments.ml45 import ML45, ML45Config
 

@@ -70,9 +70,11 @@ class EvalConfig:
     env_workers: int = 2
     # Weights the policy acts with: fp32 (exact), bf16 or int8 (Policy.for_inference).
     inference_precision: str = "fp32"
+    # Data without a simulator (LeRobot datasets): action error on this many windows per task.
+    windows: int = 256
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "envs_per_task", "max_envs", "env_groups"):
+        for name in ("episodes", "envs_per_task", "max_envs", "env_groups", "windows"):
             value = getattr(self, name)
             if value < 1:
                 raise ValueError(f"EvalConfig.{name} must be at least 1, got {value}")

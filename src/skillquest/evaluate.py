@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from skillquest.configs import EvalConfig
 from skillquest.data.collect import episode_seed
+from skillquest.data.dataset import DemoDataset
 from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
 from skillquest.envs.episodes import Envs, GroupState, Plan, make_runner
@@ -221,6 +222,63 @@ def _process() -> tuple[int, int]:
 
 
 @torch.no_grad()
+@torch.no_grad()
+def action_errors(policy: Policy, dataset: DemoDataset, windows: int = 256, seed: int = 1) -> dict:
+    """Without a simulator (a robot's own data): how far the policy's action chunks are
+    from the demonstrations' next actions, per task, in the data's units. L1 per action
+    dimension over the executed T_a actions and over the whole chunk, padded steps left
+    out, on `windows` windows per task drawn with `seed`. `dataset`: a DemoDataset in the
+    policy's units (`load_dataset`)."""
+    policy = policy.eval()
+    generator = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)  # the policy's sampling
+    names = {i: t for t, i in dataset.task_ids.items()}
+    per_task = []
+    for task_id in torch.unique(dataset.task_id).tolist():
+        rows = (dataset.task_id == task_id).nonzero().squeeze(1)
+        rows = rows[torch.randperm(len(rows), generator=generator)][:windows]
+        batch = dataset.batch(rows)
+        predicted = policy.predict_action_chunk(batch).float()
+        target = policy.unnormalize_actions(batch["actions"])
+        n = min(predicted.shape[1], target.shape[1])
+        error = (predicted[:, :n] - target[:, :n]).abs().mean(-1)
+        keep = ~batch["action_is_pad"][:, :n]
+        executed = min(policy.execution_horizon, n)
+        per_task.append(
+            {
+                "task": names[task_id],
+                "task_id": task_id,
+                "windows": len(rows),
+                "l1_executed": round(float(error[:, :executed][keep[:, :executed]].mean()), 6),
+                "l1_chunk": round(float(error[keep].mean()), 6),
+            }
+        )
+    overall = {
+        k: round(float(np.mean([t[k] for t in per_task])), 6) for k in ("l1_executed", "l1_chunk")
+    }
+    return {
+        "mode": "offline",
+        "per_task": per_task,
+        "overall": {**overall, "windows": sum(t["windows"] for t in per_task)},
+        "eval": {"windows": windows, "seed": seed},
+    }
+
+
+def errors_table(info: dict) -> str:
+    """Markdown table of an offline evaluation (`action_errors`)."""
+    lines = ["| task | L1 executed actions | L1 whole chunk | windows |", "|---|---|---|---|"]
+    for t in info["per_task"]:
+        lines.append(
+            f"| {t['task']} | {t['l1_executed']:.4f} | {t['l1_chunk']:.4f} | {t['windows']} |"
+        )
+    o = info["overall"]
+    lines.append(
+        f"| **mean over tasks** | **{o['l1_executed']:.4f}** | **{o['l1_chunk']:.4f}** | "
+        f"{o['windows']} |"
+    )
+    return "\n".join(lines) + "\n"
+
+
 def chunk_latency_ms(policy: Policy, batch: dict, repeats: int = 50, warmup: int = 3) -> float:
     """Median wall time of one `predict_action_chunk` call on `batch`, in milliseconds."""
     times = []
@@ -276,7 +334,8 @@ def write_report(info: dict, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     text = json.dumps(info, indent=2, allow_nan=False)  # NaN is not JSON: never write it
     atomic_write_text(out_dir / "eval_info.json", text + "\n")
-    atomic_write_text(out_dir / "results.md", results_table([info]))
+    table = errors_table(info) if info.get("mode") == "offline" else results_table([info])
+    atomic_write_text(out_dir / "results.md", table)
 
 
 def results_table(infos: Sequence[dict]) -> str:

@@ -29,6 +29,7 @@ import torch
 from skillquest.data.collect import CollectConfig, collect
 from skillquest.data.dataset import DemoDataset, check_files
 from skillquest.data.language import CLIP_MODEL, embed_instructions
+from skillquest.data.lerobot import LeRobotData, obs_key, read_lerobot
 from skillquest.envs import libero as lb
 from skillquest.envs import metaworld as mw
 from skillquest.evaluate import (
@@ -36,6 +37,7 @@ from skillquest.evaluate import (
     EvalConfig,
     LiberoEnvs,
     MetaWorldEnvs,
+    action_errors,
     chunk_latency_ms,
     comparison_table,
     rollout,
@@ -54,7 +56,13 @@ class RunConfig:
     tasks: tuple[str, ...]
     policy: str = "quest"
     suite: str = "metaworld"  # or a LIBERO suite: libero_90, libero_10, ...
-    obs_keys: tuple[str, ...] = ("obs_gt",)
+    obs_keys: tuple[str, ...] = ("obs_gt",)  # LeRobot data: feature names (observation.state)
+    # hdf5: the suite's demonstration files; lerobot: a LeRobot dataset (folder or Hub id)
+    # in data_dir, its task strings as instructions (skillquest.data.lerobot).
+    data_format: str = "hdf5"
+    # Learn actions scaled to [-1, 1] from the data's range (Policy.set_action_range);
+    # None: for LeRobot data (any units), not for MetaWorld / LIBERO (already in [-1, 1]).
+    normalize_actions: bool | None = None
     preset: str = "small"
     image_size: int = 128  # of camera observations
     num_demos: int | None = None  # per task; None: all
@@ -77,6 +85,8 @@ class RunConfig:
     overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.data_format not in ("hdf5", "lerobot"):
+            raise ValueError(f"data_format must be hdf5 or lerobot, got {self.data_format!r}")
         if self.suite != "metaworld" and self.suite not in lb.SUITES:
             raise ValueError(
                 f"unknown suite {self.suite!r}; choose metaworld or one of {lb.SUITES}"
@@ -84,7 +94,11 @@ class RunConfig:
 
     @property
     def is_libero(self) -> bool:
-        return self.suite != "metaworld"
+        return self.suite != "metaworld" and not self.is_lerobot
+
+    @property
+    def is_lerobot(self) -> bool:
+        return self.data_format == "lerobot"
 
 
 def task_ids(suite: str = "metaworld") -> dict[str, int]:
@@ -110,10 +124,14 @@ def resolve_tasks(suite: str, spec: str) -> tuple[str, ...]:
 
 
 def task_embeddings(run: RunConfig, tasks: tuple[str, ...], run_dir: Path) -> dict | None:
-    """LIBERO: each task's instruction embedding (cached in the run folder); else None."""
-    if not run.is_libero:
+    """LIBERO: each task's instruction embedding (cached in the run folder); LeRobot data:
+    of each task string; else None."""
+    if run.is_lerobot:
+        instructions = {t: t for t in tasks}
+    elif run.is_libero:
+        instructions = {t: lb.instruction(run.suite, t) for t in tasks}
+    else:
         return None
-    instructions = {t: lb.instruction(run.suite, t) for t in tasks}
     with process_state().main_process_first():  # one process runs the encoder, the rest read
         embs = embed_instructions(
             list(instructions.values()), run.text_encoder, run.text_model, cache_dir=run_dir
@@ -127,8 +145,85 @@ def demo_files(run: RunConfig) -> list[Path]:
     return [Path(run.data_dir) / f"{t}.hdf5" for t in run.tasks]
 
 
-def load_dataset(run: RunConfig, policy: Policy, task_embs: dict | None) -> DemoDataset:
-    """The run's demos in the policy's windows; `task_embs` from `task_embeddings`."""
+@dataclass
+class Demos:
+    """A run's demonstrations as far as building a policy needs them (files checked);
+    LeRobot data is read here once, and kept for `load_dataset`."""
+
+    action_dim: int
+    obs_shapes: dict[str, tuple[int, ...]]
+    task_ids: dict[str, int]
+    lerobot: LeRobotData | None = None
+
+
+def read_demos(run: RunConfig) -> Demos:
+    if run.is_lerobot:
+        data = read_lerobot(run.data_dir, run.obs_keys or None, run.image_size)
+        unknown = sorted(set(run.tasks) - set(data.tasks))
+        if unknown:
+            raise ValueError(f"{data.root}: no episodes of task(s) {unknown} ({data.tasks})")
+        data.episodes, data.episode_index = _chosen(run, data)
+        ids = {t: i for i, t in enumerate(sorted(data.tasks))}
+        return Demos(data.episodes[0][1].shape[1], data.obs_shapes(), ids, data)
+    bench = lb if run.is_libero else mw
+    check_files(demo_files(run), run.obs_keys)
+    shapes = {k: bench.obs_shape(k, run.image_size) for k in run.obs_keys}
+    return Demos(bench.ACTION_DIM, shapes, task_ids(run.suite))
+
+
+def _obs_stats(dataset: DemoDataset, demos: Demos) -> dict:
+    """Observation statistics: the data's; a LeRobot dataset's own (meta/stats.json, over
+    all its episodes, as LeRobot normalizes) where it has them."""
+    stats = dataset.obs_stats()
+    for feature, values in demos.lerobot.stats.items() if demos.lerobot else ():
+        key = obs_key(feature)
+        if key in stats and {"mean", "std"} <= set(values):
+            stats[key] = {k: torch.tensor(values[k]).float() for k in ("mean", "std")}
+    return stats
+
+
+def _chosen(run: RunConfig, data: LeRobotData) -> tuple[list, list[int]]:
+    """The LeRobot episodes of the run's tasks, its demo_indices or first num_demos each."""
+    kept, index, per_task = [], [], dict.fromkeys(run.tasks, 0)
+    for e, episode in zip(data.episode_index, data.episodes, strict=True):
+        task = episode[0]
+        if task not in per_task or (run.demo_indices and e not in run.demo_indices):
+            continue
+        if run.num_demos is not None and per_task[task] >= run.num_demos:
+            continue
+        per_task[task] += 1
+        kept.append(episode)
+        index.append(e)
+    if run.num_demos is not None and min(per_task.values()) < run.num_demos:
+        raise ValueError(
+            f"{data.root}: fewer than {run.num_demos} episodes of some task: {per_task}"
+        )
+    return kept, index
+
+
+def load_dataset(
+    run: RunConfig, policy: Policy, task_embs: dict | None, demos: Demos | None = None
+) -> DemoDataset:
+    """The run's demos in the policy's windows, actions in the policy's units; `task_embs`
+    from `task_embeddings`, `demos` from `read_demos` (read again when not given)."""
+    demos = demos or read_demos(run)
+    if demos.lerobot is not None:
+        dataset = DemoDataset.from_episodes(
+            demos.lerobot.episodes,
+            tuple(demos.obs_shapes),
+            demos.task_ids,
+            policy.sequence_length,
+            policy.config.obs_history,
+            task_embs,
+            source=str(demos.lerobot.root),
+        )
+    else:
+        dataset = _hdf5_dataset(run, policy, task_embs)
+    dataset.normalize_actions(policy.normalize_actions)
+    return dataset
+
+
+def _hdf5_dataset(run: RunConfig, policy: Policy, task_embs: dict | None) -> DemoDataset:
     return DemoDataset(
         demo_files(run),
         run.obs_keys,
@@ -275,26 +370,28 @@ def train(
 def _train(
     run: RunConfig, run_dir: Path, resume: bool, log_to: Sequence[str] = ()
 ) -> tuple[Policy, DemoDataset]:
-    bench = lb if run.is_libero else mw
-    shapes = {k: bench.obs_shape(k, run.image_size) for k in run.obs_keys}
+    demos = read_demos(run)
+    dim, shapes = demos.action_dim, demos.obs_shapes
     # An unknown policy or a bad field of its config is refused before anything is written.
-    policy_config(
-        run.policy, run.preset, bench.ACTION_DIM, shapes, num_tasks=1, **run.policy_config
-    )
-    check_files(demo_files(run), run.obs_keys)
+    policy_config(run.policy, run.preset, dim, shapes, num_tasks=1, **run.policy_config)
     with started(run, run_dir, resume):
         embs = task_embeddings(run, run.tasks, run_dir)
         if embs is not None:
             task = {"task_emb_dim": len(next(iter(embs.values())))}
         else:
-            task = {"num_tasks": len(task_ids())}
+            task = {"num_tasks": len(demos.task_ids)}
         # The initial weights are a function of the seed, as the batches are.
         torch.manual_seed(next(iter(run.stages.values())).seed if run.stages else 0)
-        policy = make_policy(
-            run.policy, run.preset, bench.ACTION_DIM, shapes, **task, **run.policy_config
-        )
-        dataset = load_dataset(run, policy, embs)
-        policy.set_obs_stats(dataset.obs_stats())
+        policy = make_policy(run.policy, run.preset, dim, shapes, **task, **run.policy_config)
+        dataset = load_dataset(run, policy, embs, demos)
+        if run.normalize_actions or (run.normalize_actions is None and run.is_lerobot):
+            if demos.lerobot is not None:
+                low, high = demos.lerobot.action_range()
+            else:
+                low, high = dataset.actions.amin(0).tolist(), dataset.actions.amax(0).tolist()
+            policy.set_action_range(low, high)
+            dataset.normalize_actions(policy.normalize_actions)
+        policy.set_obs_stats(_obs_stats(dataset, demos))
     with run_tracker(run_dir, run, log_to) as tracker:
         for stage in policy.training_stages:
             _run_stage(policy, stage, run, dataset, run_dir, resume, tracker)
@@ -318,7 +415,8 @@ def finetune(
         run,
         policy=pretrained.policy,
         preset=pretrained.preset,
-        obs_keys=tuple(policy.config.obs_shapes),
+        # LeRobot data: the pretrained run's feature names (the policy's keys are derived).
+        obs_keys=pretrained.obs_keys if run.is_lerobot else tuple(policy.config.obs_shapes),
         image_size=pretrained.image_size,
         text_encoder=pretrained.text_encoder,
         text_model=pretrained.text_model,
@@ -330,9 +428,10 @@ def finetune(
             if not hasattr(policy.config, name):
                 raise ValueError(f"{name} is a QueST setting; {run.policy} has no {name}")
             setattr(policy.config, name, value)  # saved with the fine-tuned policy
-    check_files(demo_files(run), run.obs_keys)
+    demos = read_demos(run)
     with started(run, run_dir, resume):
-        dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
+        embs = task_embeddings(run, run.tasks, run_dir)
+        dataset = load_dataset(run, policy, embs, demos)
     with run_tracker(run_dir, run, log_to) as tracker:
         _run_stage(policy, policy.finetune_stage, run, dataset, run_dir, resume, tracker)
     save_policy(policy, run_dir)
@@ -349,26 +448,33 @@ def eval_folder(
 ) -> Path:
     """runs/<name>/eval/<settings>: one folder per evaluation setting, so that no result
     overwrites another (e.g. 50ep_seed1, 50ep_seed1_execution_horizon=2_best-checkpoint)."""
-    parts = [f"{config.episodes}ep", f"seed{config.seed}"]
+    # LeRobot data (no simulator): action errors on windows of the demonstrations.
+    size = f"offline{config.windows}w" if run.is_lerobot else f"{config.episodes}ep"
+    parts = [size, f"seed{config.seed}"]
     if tasks is not None and tuple(tasks) != tuple(run.tasks):
         joined = ",".join(tasks)
         digest = hashlib.sha256(joined.encode()).hexdigest()[:8]
         parts.append(f"tasks-{joined if len(joined) <= 40 else digest}")
     defaults = EvalConfig()
-    if config.max_steps is not None:
-        parts.append(f"max{config.max_steps}steps")
-    layout = (config.envs_per_task, config.max_envs, config.env_groups)
-    if layout != (defaults.envs_per_task, defaults.max_envs, defaults.env_groups):
-        # They decide the order of the policy's random draws, hence the episodes.
-        parts.append(f"envs{config.envs_per_task}x{config.max_envs}g{config.env_groups}")
-    if config.env_workers > 1:  # each worker's share of the tasks has its own slots
-        parts.append(f"workers{config.env_workers}")
+    if not run.is_lerobot:
+        parts += _rollout_parts(config, defaults)
     if config.inference_precision != defaults.inference_precision:
         parts.append(config.inference_precision)
     parts += [f"{k}={v}" for k, v in sorted((policy_config or {}).items())]
     if best_checkpoint:
         parts.append("best-checkpoint")
     return Path(run_dir) / "eval" / "_".join(parts)
+
+
+def _rollout_parts(config: EvalConfig, defaults: EvalConfig) -> list[str]:
+    parts = [f"max{config.max_steps}steps"] if config.max_steps is not None else []
+    layout = (config.envs_per_task, config.max_envs, config.env_groups)
+    if layout != (defaults.envs_per_task, defaults.max_envs, defaults.env_groups):
+        # They decide the order of the policy's random draws, hence the episodes.
+        parts.append(f"envs{config.envs_per_task}x{config.max_envs}g{config.env_groups}")
+    if config.env_workers > 1:  # each worker's share of the tasks has its own slots
+        parts.append(f"workers{config.env_workers}")
+    return parts
 
 
 def latest_eval(run_dir: str | Path) -> dict:
@@ -421,8 +527,16 @@ def evaluate_policy(
     tasks: tuple[str, ...] | None = None,
     out_dir: Path | None = None,
 ) -> dict:
-    """Roll the policy out on the run's benchmark (or on other `tasks` of it)."""
+    """Roll the policy out on the run's benchmark (or on other `tasks` of it); LeRobot data
+    (no simulator): the action errors on its windows (`action_errors`)."""
     tasks = tasks or run.tasks
+    if run.is_lerobot:
+        run = replace(run, tasks=tuple(tasks))
+        dataset = load_dataset(run, policy, task_embeddings(run, run.tasks, run_dir))
+        info = action_errors(policy, dataset, config.windows, config.seed)
+        if out_dir is not None and process_state().is_main_process:
+            write_report(info, out_dir)
+        return info
     keys = tuple(policy.config.obs_shapes)
     if run.is_libero:
         envs: Envs = LiberoEnvs(run.suite, keys, run.image_size)
@@ -457,18 +571,24 @@ def evaluate_checkpoints(
             continue
         policy = with_inference_settings(load_policy(checkpoint), policy_config)
         infos[checkpoint.name] = evaluate_policy(policy, run, run_dir, config, tasks, out)
-    best = max(infos, key=lambda k: infos[k]["overall"]["mean_task_pc_success"])
-    info = {
-        **infos[best],
-        "best_checkpoint": best,
-        "checkpoints": {k: v["overall"]["mean_task_pc_success"] for k, v in infos.items()},
-    }
+    best = max(infos, key=lambda k: _score(infos[k]))
+    info = {**infos[best], "best_checkpoint": best}
+    info["checkpoints"] = {k: v["overall"][_SCORE[v.get("mode")]] for k, v in infos.items()}
     if process_state().is_main_process:
         write_report(info, folder)
     _mark_latest(folder)
     with run_tracker(run_dir, run, log_to) as tracker:
         tracker.log_eval(folder.name, info, folder / "checkpoints" / best / "videos")
     return info
+
+
+# What picks the best checkpoint: success in a simulator, else the offline action error.
+_SCORE = {None: "mean_task_pc_success", "offline": "l1_executed"}
+
+
+def _score(info: dict) -> float:
+    value = info["overall"][_SCORE[info.get("mode")]]
+    return -value if info.get("mode") == "offline" else value
 
 
 def last_metrics(run_dir: Path, stage: str) -> dict:

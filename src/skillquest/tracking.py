@@ -68,10 +68,19 @@ class Tracker:
             self._wandb.log({**row, f"{stage}/step": step})
 
     def log_eval(self, setting: str, info: Mapping[str, Any], videos: Path | None = None) -> None:
-        """An evaluation's success per task and overall (`info`: eval_info.json), and its
-        mp4s when it made some (W&B only: TensorBoard's video panel needs moviepy)."""
-        values = {f"{t['task']}": t["pc_success"] for t in info["per_task"]}
-        values["mean_task"] = info["overall"]["mean_task_pc_success"]
+        """An evaluation's numbers per task and overall (`info`: eval_info.json; success,
+        or action errors offline), and its mp4s when it made some (W&B only: TensorBoard's
+        video panel needs moviepy)."""
+        if not self.backends:
+            return
+        values = {}
+        for task in info["per_task"]:
+            for key, value in task.items():
+                if key not in ("task", "task_id") and isinstance(value, int | float):
+                    values[f"{task['task']}/{key}"] = value
+        for key, value in info["overall"].items():
+            if isinstance(value, int | float):
+                values[f"overall/{key}"] = value
         if "tensorboard" in self.backends:
             self.start_stage("eval", 0)
             writer = self._writers["eval"]

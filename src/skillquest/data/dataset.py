@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import h5py
@@ -43,30 +43,69 @@ class DemoDataset:
             raise ValueError("give num_demos or demo_indices, not both")
         if not files:
             raise ValueError("no demonstration files given")
+        groups = []
+        for file in files:
+            task, episodes = _read_file(Path(file), tuple(obs_keys), num_demos, demo_indices)
+            groups.append((str(file), task, episodes))
+        self._build(groups, obs_keys, task_ids, sequence_length, obs_history, task_embs)
+
+    @classmethod
+    def from_episodes(
+        cls,
+        episodes: Sequence[tuple[str, np.ndarray, dict[str, np.ndarray]]],
+        obs_keys: Sequence[str],
+        task_ids: Mapping[str, int],
+        sequence_length: int = 32,
+        obs_history: int = 1,
+        task_embs: Mapping[str, Tensor] | None = None,
+        source: str = "episodes",
+    ) -> DemoDataset:
+        """The windows of in-memory episodes, (task, actions (T, A), obs {key: (T, ...)})
+        each, e.g. those of a LeRobot dataset (skillquest.data.lerobot); `source` names
+        them in errors."""
+        if not episodes:
+            raise ValueError(f"{source}: no episodes")
+        self = cls.__new__(cls)
+        groups = [(source, task, [(actions, obs)]) for task, actions, obs in episodes]
+        self._build(groups, obs_keys, task_ids, sequence_length, obs_history, task_embs)
+        return self
+
+    def _build(
+        self,
+        groups: Sequence[tuple[str, str, list[tuple[np.ndarray, dict[str, np.ndarray]]]]],
+        obs_keys: Sequence[str],
+        task_ids: Mapping[str, int],
+        sequence_length: int,
+        obs_history: int,
+        task_embs: Mapping[str, Tensor] | None,
+    ) -> None:
+        """One array per key from (source, task, episodes) groups."""
         self.obs_keys = tuple(obs_keys)
         self.sequence_length = sequence_length
         self.obs_history = obs_history
         actions, obs, task_of_step, starts, ends = [], {k: [] for k in self.obs_keys}, [], [], []
         self.tasks: list[str] = []
         offset = 0
-        for file in files:
-            task, episodes = _read_file(Path(file), self.obs_keys, num_demos, demo_indices)
+        for source, task, episodes in groups:
             if task not in task_ids:
                 raise ValueError(
-                    f"{file}: task {task!r} has no task id (known: {sorted(task_ids)})"
+                    f"{source}: task {task!r} has no task id (known: {sorted(task_ids)})"
                 )
             if task_embs is not None and task not in task_embs:
-                raise ValueError(f"{file}: no task embedding for task {task!r}")
-            self.tasks.append(task)
+                raise ValueError(f"{source}: no task embedding for task {task!r}")
+            if task not in self.tasks:
+                self.tasks.append(task)
             for ep_actions, ep_obs in episodes:
                 if actions and ep_actions.shape[1] != actions[0].shape[1]:
                     raise ValueError(
-                        f"{file}: actions are {ep_actions.shape[1]}-d, other files' are "
+                        f"{source}: actions are {ep_actions.shape[1]}-d, other episodes' are "
                         f"{actions[0].shape[1]}-d"
                     )
                 n = len(ep_actions)
                 actions.append(ep_actions)
                 for key in self.obs_keys:
+                    if key not in ep_obs:
+                        raise KeyError(f"{source}: no observation {key!r} (has {sorted(ep_obs)})")
                     obs[key].append(ep_obs[key])
                 task_of_step.append(np.full(n, task_ids[task], dtype=np.int64))
                 starts.append(np.full(n, offset, dtype=np.int64))
@@ -78,6 +117,7 @@ class DemoDataset:
         self.episode_start = torch.from_numpy(np.concatenate(starts))
         self.episode_end = torch.from_numpy(np.concatenate(ends))
         self.num_episodes = len(actions)
+        self.task_ids = {t: task_ids[t] for t in self.tasks}
         # One row per task id, so that a batch's embeddings are one gather.
         self.task_embs = None
         if task_embs is not None:
@@ -113,6 +153,10 @@ class DemoDataset:
         if self.task_embs is not None:
             batch["task_emb"] = self.task_embs[batch["task_id"]]
         return batch
+
+    def normalize_actions(self, normalize: Callable[[Tensor], Tensor]) -> None:
+        """Replace the actions by `normalize(actions)` (a policy's `normalize_actions`)."""
+        self.actions = normalize(self.actions)
 
     def fingerprint(self) -> str:
         """A digest of what the windows' actions are made of (actions, episode bounds, T)."""
