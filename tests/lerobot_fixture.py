@@ -30,7 +30,7 @@ CAMERA = "observation.images.front"
 
 
 def make_episodes(
-    lengths: tuple[int, ...] = (37, 45, 29, 52), seed: int = 0
+    lengths: tuple[int, ...] = (37, 45, 29, 52), seed: int = 0, image: tuple[int, int] = IMAGE
 ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
     """(task, actions (T, 3), state (T, 6), frames (T, H, W, 3) uint8) per episode. The
     actions are in a robot's units, far from [-1, 1] (two joints in radians around 1.5, a
@@ -44,10 +44,10 @@ def make_episodes(
         actions = np.concatenate([joints, gripper], 1).astype(np.float32)
         state = rng.normal(size=(n, STATE_DIM)).astype(np.float32) + actions[:, :1]
         # Smooth frames (a colour that drifts, a bar that moves): little codec error.
-        frames = np.zeros((n, *IMAGE, 3), dtype=np.uint8)
+        frames = np.zeros((n, *image, 3), dtype=np.uint8)
         for k in range(n):
             frames[k] = (40 + 150 * k / n, 90, 200 - 120 * k / n)
-            col = int((IMAGE[1] - 4) * k / n)
+            col = int((image[1] - 4) * k / n)
             frames[k, :, col : col + 4] = 255
         episodes.append((TASKS[i % len(TASKS)], actions, state, frames))
     return episodes
@@ -59,7 +59,7 @@ def _encode(path: Path, frames: list[np.ndarray]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as container:
         stream = container.add_stream("libx264", rate=FPS)
-        stream.width, stream.height = IMAGE[1], IMAGE[0]
+        stream.height, stream.width = frames[0].shape[:2]
         stream.pix_fmt = "yuv420p"
         stream.options = {"crf": "10", "bf": "0"}
         for frame in frames:
@@ -69,17 +69,17 @@ def _encode(path: Path, frames: list[np.ndarray]) -> None:
             container.mux(packet)
 
 
-def _features() -> dict:
+def _features(image: tuple[int, int] = IMAGE) -> dict:
     return {
         "observation.state": {"dtype": "float32", "shape": [STATE_DIM], "names": None},
         "action": {"dtype": "float32", "shape": [ACTION_DIM], "names": ["j1", "j2", "grip"]},
         CAMERA: {
             "dtype": "video",
-            "shape": [*IMAGE, 3],
+            "shape": [*image, 3],
             "names": ["height", "width", "channels"],
             "info": {
-                "video.height": IMAGE[0],
-                "video.width": IMAGE[1],
+                "video.height": image[0],
+                "video.width": image[1],
                 "video.codec": "h264",
                 "video.pix_fmt": "yuv420p",
                 "video.is_depth_map": False,
@@ -162,7 +162,7 @@ def write_v30(root: Path, episodes, per_file: int = 2) -> Path:
         "splits": {"train": f"0:{len(episodes)}"},
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
         "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-        "features": _features(),
+        "features": _features(episodes[0][3].shape[1:3]),
     }
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     (root / "meta" / "stats.json").write_text(json.dumps(_stats(episodes), indent=4))
@@ -224,7 +224,7 @@ def write_v21(root: Path, episodes) -> Path:
         "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
         "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/"
         "episode_{episode_index:06d}.mp4",
-        "features": _features(),
+        "features": _features(episodes[0][3].shape[1:3]),
     }
     (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     (root / "meta" / "stats.json").write_text(json.dumps(_stats(episodes), indent=4))

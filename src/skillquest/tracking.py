@@ -14,6 +14,7 @@ Training metrics are logged as `<stage>/<name>` against that stage's own step
 from __future__ import annotations
 
 import os
+import secrets
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -127,7 +128,7 @@ def _wandb_run(run_dir: Path, config: dict[str, Any]) -> Any:
         raise ImportError("--log-to wandb needs the wandb package: pip install wandb") from e
     run_dir.mkdir(parents=True, exist_ok=True)
     id_file = run_dir / "wandb_id"
-    run_id = id_file.read_text().strip() if id_file.is_file() else wandb.util.generate_id()
+    run_id = id_file.read_text().strip() if id_file.is_file() else secrets.token_hex(4)
     id_file.write_text(run_id + "\n")
     return wandb.init(
         project=os.environ.get("WANDB_PROJECT", "skillquest"),
