@@ -1,5 +1,6 @@
 """Image augmentation of training batches (the authors' config/algo/aug/image.yaml)."""
 
+import numpy as np
 import torch
 
 from skillquest.data.augmentation import ImageAugmentation, camera_keys
@@ -102,3 +103,24 @@ def test_the_trainer_augments_training_batches_only(tmp_path):
     policy.eval()
     policy.predict_action_chunk(Images().batch(torch.arange(2)))  # inference: never augmented
     assert not seen
+
+
+def test_a_stage_that_does_not_observe_is_not_augmented(tmp_path):
+    from conftest import tiny_policy
+
+    from skillquest.data.dataset import DemoDataset
+    from skillquest.train import TrainConfig, Trainer
+
+    shapes = {"cam": (3, 16, 16)}
+    episodes = [("t", np.zeros((40, 3), np.float32), {"cam": np.zeros((40, 3, 16, 16), np.uint8)})]
+    data = DemoDataset.from_episodes(episodes, ["cam"], {"t": 0})
+    config = TrainConfig(steps=1, batch_size=4)
+    for obs_conditioned, stage, augmented in (
+        (False, "tokenizer", False),  # actions only: the images are not even looked at
+        (False, "prior", True),
+        (True, "tokenizer", True),  # the decoder sees observations: augment
+    ):
+        tokenizer = {"obs_conditioned_decoder": obs_conditioned}
+        policy = tiny_policy(obs_shapes=shapes, stage=stage, tokenizer=tokenizer)
+        trainer = Trainer(policy, data, config, tmp_path / f"{stage}{obs_conditioned}")
+        assert (trainer.augmentation is not None) == augmented

@@ -174,7 +174,8 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(device) if config.mixed_precision == "fp16" else None
         self.targets: dict[str, torch.Tensor] = {}  # per window, from frozen weights
         cameras = camera_keys(policy.config.obs_shapes)
-        self.augmentation = ImageAugmentation(cameras) if cameras and config.augmentation else None
+        augment = cameras and config.augmentation and policy.observes
+        self.augmentation = ImageAugmentation(cameras) if augment else None
         self.step = 0
         self.elapsed_s = 0.0  # training time over all sessions of this run, resumes included
 

@@ -133,6 +133,12 @@ class Policy(PretrainedMixin, nn.Module, ABC):
         """A digest of the weights `frozen_targets` depends on; None: no such targets."""
         return None
 
+    @property
+    def observes(self) -> bool:
+        """Whether the current stage's `forward` looks at the observations; the trainer
+        augments camera images only when it does (not in QueST's tokenizer stage)."""
+        return True
+
     def after_optimizer_step(self) -> None:
         """Called by the trainer after every optimizer step (e.g. to update an EMA)."""
 

@@ -50,6 +50,11 @@ class QuestPolicy(Policy):
     def sequence_length(self) -> int:
         return self.config.tokenizer.sequence_length
 
+    @property
+    def observes(self) -> bool:
+        # The tokenizer stage learns from actions alone, unless the decoder sees observations.
+        return self.config.stage != "tokenizer" or self.decoder_obs_proj is not None
+
     # ---- stages --------------------------------------------------------------------------
     def set_stage(self, stage: Stage) -> None:  # type: ignore[override]
         """Choose what `forward` trains and freeze everything else.
