@@ -409,14 +409,16 @@ def _decoded(path: Path, size: int | None, cache: Path) -> tuple[np.ndarray, np.
     except av.FFmpegError as e:
         raise ValueError(f"{path} is not a readable video: {e}") from e
     frames, times = [], []
+    # One reformatter for the file: it keeps its scaling context from frame to frame.
+    reformatter = av.video.reformatter.VideoReformatter()
     with container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
         total = stream.frames or None
         for frame in tqdm(container.decode(stream), total=total, desc=f"decode {path.name}"):
-            if size is not None:
-                frame = frame.reformat(width=size, height=size)
-            frames.append(frame.to_ndarray(format="rgb24").transpose(2, 0, 1))
+            width, height = (size, size) if size is not None else (frame.width, frame.height)
+            rgb = reformatter.reformat(frame, width=width, height=height, format="rgb24")
+            frames.append(rgb.to_ndarray().transpose(2, 0, 1))
             times.append(float(frame.time))
     array, stamps = np.stack(frames), np.asarray(times)
     cache.mkdir(parents=True, exist_ok=True)
