@@ -45,26 +45,32 @@ class Tracker:
         self.run_dir = Path(run_dir)
         self.backends = parse_log_to(backends)
         self._writers: dict[str, Any] = {}  # stage -> TensorBoard SummaryWriter
+        self._started: set[str] = set()
         self._wandb: Any = None
         if "wandb" in self.backends:
             self._wandb = _wandb_run(self.run_dir, dict(config or {}))
 
     def start_stage(self, stage: str, step: int) -> None:
-        """A training stage begins (`step` 0) or resumes from a checkpoint at `step`."""
-        if "tensorboard" in self.backends and stage not in self._writers:
+        """A training stage begins (`step` 0) or resumes from a checkpoint at `step`; once
+        per stage (later calls do nothing)."""
+        if stage in self._started:
+            return
+        self._started.add(stage)
+        if "tensorboard" in self.backends:
             # purge_step: a resumed stage drops the events its previous session logged past
             # the checkpoint it resumes from, as metrics.jsonl does.
             self._writers[stage] = _summary_writer(self.run_dir / "tensorboard" / stage, step)
+        if self._wandb is not None:
+            self._wandb.define_metric(f"{stage}/*", step_metric=f"{stage}/step")
 
     def log_metrics(self, stage: str, step: int, metrics: Mapping[str, float]) -> None:
         """One logged row of a training stage."""
+        self.start_stage(stage, 0)
         if "tensorboard" in self.backends:
-            self.start_stage(stage, 0)
             writer = self._writers[stage]
             for key, value in metrics.items():
                 writer.add_scalar(key, value, step)
         if self._wandb is not None:
-            self._wandb.define_metric(f"{stage}/*", step_metric=f"{stage}/step")
             row = {f"{stage}/{k}": v for k, v in metrics.items()}
             self._wandb.log({**row, f"{stage}/step": step})
 
@@ -83,7 +89,9 @@ class Tracker:
             if isinstance(value, int | float):
                 values[f"overall/{key}"] = value
         if "tensorboard" in self.backends:
-            self.start_stage("eval", 0)
+            # Not start_stage: evaluations have no training step for W&B to plot against.
+            if "eval" not in self._writers:
+                self._writers["eval"] = _summary_writer(self.run_dir / "tensorboard" / "eval", 0)
             writer = self._writers["eval"]
             for key, value in values.items():
                 writer.add_scalar(f"{setting}/{key}", value, 0)
@@ -100,6 +108,7 @@ class Tracker:
         for writer in self._writers.values():
             writer.close()
         self._writers.clear()
+        self._started.clear()
         if self._wandb is not None:
             self._wandb.finish()
             self._wandb = None

@@ -315,8 +315,8 @@ def _frames(
                 continue
             rows = np.nonzero(episode == e)[0]
             rows = rows[np.argsort(frame[rows], kind="stable")]
-            got = parts.setdefault(int(e), {n: [] for n in [*names, "frame_index"]})
-            got.setdefault("task_index", []).append(task[rows])
+            got = parts.setdefault(int(e), {n: [] for n in [*names, "frame_index", "task_index"]})
+            got["task_index"].append(task[rows])
             got["frame_index"].append(frame[rows])
             for n in names:
                 got[n].append(columns[n][rows])
