@@ -128,12 +128,14 @@ def test_files_are_written_with_the_process_umask(tmp_path):
 
 
 def test_demo_keeps_the_users_thread_count(monkeypatch, tmp_path):
-    monkeypatch.setattr(pipeline, "collect", lambda config: [])
-    monkeypatch.setattr(pipeline, "train", lambda run, out, resume: None)
-    monkeypatch.setattr(pipeline, "evaluate_run", lambda out, config: {})
+    from skillquest.experiments import demo
+
+    monkeypatch.setattr(demo, "collect", lambda config: [])
+    monkeypatch.setattr(demo, "train", lambda run, out, resume: None)
+    monkeypatch.setattr(demo, "evaluate_run", lambda out, config: {})
     torch.set_num_threads(1)
     try:
-        pipeline.demo(tmp_path / "out", tmp_path / "data")
+        demo.demo(tmp_path / "out", tmp_path / "data")
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(2)

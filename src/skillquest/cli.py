@@ -454,6 +454,9 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", default="runs/demo")
     d.add_argument("--data", default="data/metaworld-demo")
     d.add_argument("--episodes", type=_positive_int, default=50, help="per task")
+    d.add_argument("--demos", type=_positive_int, help="collected per task (default 50)")
+    d.add_argument("--seed", type=int, default=0, help="training seed")
+    d.add_argument("--eval-seed", type=int, default=1, help="MetaWorld layouts of the evaluation")
 
     pr = sub.add_parser("protocols", help="the paper's protocols, or one protocol's values")
     pr.add_argument("name", nargs="?", choices=sorted(PROTOCOLS))
@@ -629,7 +632,16 @@ def main(argv: list[str] | None = None) -> int:
     say = print if main_process else lambda *_: None
     try:
         if args.command == "demo":
-            info = pipeline.demo(args.out, args.data, episodes=args.episodes)
+            from skillquest.experiments.demo import DEMOS, demo
+
+            info = demo(
+                args.out,
+                args.data,
+                num_demos=args.demos or DEMOS,
+                episodes=args.episodes,
+                seed=args.seed,
+                eval_seed=args.eval_seed,
+            )
             say(results_table([info]))
         elif args.command == "collect":
             args = _apply_protocol(args, "collect", COLLECT_DEFAULTS)

@@ -1,5 +1,5 @@
 """The recipes behind the CLI: train a policy (every training stage in order), fine-tune it
-few-shot, evaluate a run, and the demo that chains collect → train → eval.
+few-shot, evaluate a run, compare policies (the demo is `experiments/demo.py`).
 
 A run folder:
 
@@ -26,7 +26,6 @@ from typing import Any
 
 import torch
 
-from skillquest.data.collect import CollectConfig, collect
 from skillquest.data.dataset import DemoDataset, check_files
 from skillquest.data.language import CLIP_MODEL, embed_instructions
 from skillquest.data.lerobot import LeRobotData, obs_key, read_lerobot
@@ -649,50 +648,3 @@ def compare(
         atomic_write_text(out / "comparison.json", json.dumps(summary, indent=2) + "\n")
         atomic_write_text(out / "comparison.md", comparison_table(infos, rows))
     return summary
-
-
-# The demo: easy-to-learn tasks, state observations, the small preset, 2 CPU cores.
-DEMO_TASKS = ("button-press-topdown", "door-open", "drawer-close", "reach", "window-open")
-# A higher learning rate than the paper's 1e-4, with warmup and tighter clipping, so that a
-# small model trains in minutes.
-DEMO_TRAINING = {
-    "batch_size": 128,
-    "lr": 1e-3,
-    "warmup_steps": 100,
-    "grad_clip": 1.0,
-    "checkpoint_every": 500,
-}
-
-
-def demo(
-    out: str | Path = "runs/demo",
-    data_dir: str | Path = "data/metaworld-demo",
-    tasks: tuple[str, ...] = DEMO_TASKS,
-    num_demos: int = 50,
-    tokenizer_steps: int = 1000,
-    prior_steps: int = 2000,
-    episodes: int = 50,
-    workers: int = 2,
-) -> dict:
-    collect(
-        CollectConfig(
-            tasks=tasks,
-            out_dir=str(data_dir),
-            num_demos=num_demos,
-            obs_keys=("obs_gt",),
-            workers=workers,
-        )
-    )
-    run = RunConfig(
-        data_dir=str(data_dir),
-        tasks=tasks,
-        preset="small",
-        stages={
-            "tokenizer": TrainConfig(steps=tokenizer_steps, **DEMO_TRAINING),
-            # fp32: the small prior trains faster without bf16 autocast on this kind of CPU
-            # (1213 against 965 samples/s, benchmarks/core_speed.py --preset small).
-            "prior": TrainConfig(steps=prior_steps, mixed_precision="no", **DEMO_TRAINING),
-        },
-    )
-    train(run, out, resume=True)
-    return evaluate_run(out, EvalConfig(episodes=episodes))
