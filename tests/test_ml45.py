@@ -129,3 +129,26 @@ def test_a_unit_killed_mid_way_resumes(tmp_path):
     assert json.loads(metrics.splitlines()[-1])["step"] == 70  # 70 % of the 100 steps
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert "fewshot" in report["results"]["quest"]
+
+
+def test_the_wall_clock_table_sums_every_unit_once_all_seeds_are_done():
+    from skillquest.experiments.ml45 import wall_clock_table
+
+    seed = {"train_s": {"finetune": 100.0}, "checkpoints_eval_s": 600.0}
+    results = {
+        "quest": {
+            "multitask": {"eval_s": 300.0},
+            "train_s": {"tokenizer": 1000.0, "prior": 2000.0},
+            "fewshot": {"seeds": {0: seed, 1: seed}},
+            "fewshot_complete": True,
+        },
+        "act": {"multitask": {"eval_s": 200.0}, "train_s": {"train": 1200.0},
+                "fewshot": {"seeds": {0: seed}}, "fewshot_complete": False},  # fmt: skip
+        "vqbet": {},  # not pretrained yet: no row
+    }
+    rows = [line for line in wall_clock_table(results) if line.startswith("| ")][1:]
+    assert len(rows) == 2
+    assert rows[0] == (
+        "| quest | 3000 (tokenizer 1000, prior 2000) | 300 | 100.0 | 600.0 | 4700 (1.31 h) |"
+    )
+    assert rows[1].endswith("| 100.0 | 600.0 | – |")  # one seed of three: no total yet

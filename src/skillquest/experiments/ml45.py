@@ -261,6 +261,12 @@ class ML45:
         path = self._eval_info_path(run_dir, best)
         return read_json(path) if path is not None and path.exists() else None
 
+    def _checkpoints_eval_s(self, run_dir: Path) -> float:
+        path = self._eval_info_path(run_dir, True)
+        assert path is not None
+        infos = sorted((path.parent / "checkpoints").glob("*/eval_info.json"))
+        return round(sum(read_json(i)["overall"]["eval_s"] for i in infos), 1)
+
     def results(self) -> dict:
         """What has been measured so far, per policy (incomplete units are left out)."""
         out: dict[str, Any] = {}
@@ -273,16 +279,20 @@ class ML45:
             for variant in self.variants(policy):
                 seeds = {}
                 for seed in self.config.seeds:
-                    info = self._latest(self.dir(policy, seed, variant), True)
+                    run_dir = self.dir(policy, seed, variant)
+                    info = self._latest(run_dir, True)
                     if info is not None:
                         seeds[seed] = {
                             **_summary(info),
                             "best_checkpoint": info["best_checkpoint"],
                             "checkpoints": info["checkpoints"],
-                            "train_s": _train_seconds(self.dir(policy, seed, variant)),
+                            "train_s": _train_seconds(run_dir),
+                            "checkpoints_eval_s": self._checkpoints_eval_s(run_dir),
                         }
                 if seeds:
                     entry[f"fewshot{variant}"] = {"seeds": seeds, **_mean_se(seeds)}
+                    if not variant:
+                        entry["fewshot_complete"] = len(seeds) == len(self.config.seeds)
             out[policy] = entry
         return out
 
@@ -363,6 +373,7 @@ def report_markdown(report: dict) -> str:
         lines += ["", "QueST's few-shot variants:", "", "| variant | 5-shot % |", "|---|---|"]
         for key in ("fewshot", *ablations):
             lines.append(f"| {key} | {_cell(quest[key]['mean'], quest[key]['se'])} |")
+    lines += ["", *wall_clock_table(results)]
     repro = report["authors_code_reproduction"]["quest"]
     lines += [
         "",
@@ -384,6 +395,35 @@ def report_markdown(report: dict) -> str:
                 cells = ", ".join(f"{s['per_task'][task]:.0f}" for s in seeds.values())
                 lines.append(f"| {task} | {cells} |")
     return "\n".join(lines) + "\n"
+
+
+def wall_clock_table(results: dict) -> list[str]:
+    """Seconds per unit of each policy's pipeline; the total once every unit is done."""
+    lines = [
+        "Wall clock per unit (s; 5-shot: mean over the seeds done; total: pretraining, "
+        "multitask evaluation and every seed's fine-tuning and checkpoint evaluations):",
+        "",
+        "| policy | pretraining (per stage) | multitask eval | 5-shot fine-tuning "
+        "| 10 checkpoint evals | total |",
+        "|---|---|---|---|---|---|",
+    ]
+    for policy, r in results.items():
+        if "multitask" not in r:
+            continue
+        stages = r["train_s"]
+        seeds = r.get("fewshot", {}).get("seeds", {})
+        tune = [s["train_s"][next(iter(s["train_s"]))] for s in seeds.values()]
+        evals = [s["checkpoints_eval_s"] for s in seeds.values()]
+        pretrain = sum(stages.values())
+        complete = r.get("fewshot_complete", False)
+        total = pretrain + r["multitask"]["eval_s"] + sum(tune) + sum(evals)
+        lines.append(
+            f"| {policy} | {pretrain:.0f} ({', '.join(f'{k} {v:.0f}' for k, v in stages.items())})"
+            f" | {r['multitask']['eval_s']:.0f} | {_cell(np.mean(tune) if tune else None)} | "
+            f"{_cell(np.mean(evals) if evals else None)} | "
+            f"{f'{total:.0f} ({total / 3600:.2f} h)' if complete else '–'} |"
+        )
+    return lines
 
 
 def figure(results: dict, path: Path) -> None:
