@@ -11,6 +11,8 @@ python -W ignore benchmarks/inference_vs_authors.py --authors-python $A/.venv/bi
 python -W ignore benchmarks/eval_speed.py --run runs/ladder/prior-nodropout \
   --tasks bin-picking,push-back,coffee-pull,stick-push,push-wall --episodes 10 \
   --max-steps 150 --repeats 2 > $D/eval_speed.json
+python -W ignore benchmarks/training_vs_authors.py --authors-python $A/.venv/bin/python \
+  --authors-src $A --threads 2 --rounds 2 > $D/training_vs_authors.json
 for b in 128 256 512; do
   python -W ignore benchmarks/core_speed.py --preset small --batch $b --train-only --steps 10 \
     > $D/train_small_b$b.json
