@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 import torch
+from authors_modules import authors_modules
 from timing import timed
 
 
@@ -30,24 +30,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--batches", default="1,50")
     args = parser.parse_args()
-    sys.path.insert(0, args.authors_src)
-    from quest.algos.quest_modules.skill_gpt import SkillGPT
-    from quest.algos.quest_modules.skill_vae import SkillVAE
-
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    vae = SkillVAE(
-        action_dim=4, encoder_dim=256, decoder_dim=256, skill_block_size=32,
-        downsample_factor=4, attn_pdrop=0.1, use_causal_encoder=True, use_causal_decoder=True,
-        encoder_heads=4, encoder_layers=2, decoder_heads=4, decoder_layers=4, vq_type="fsq",
-        fsq_level=None, codebook_dim=512, codebook_size=1024,
-    )  # fmt: skip
-    gpt = SkillGPT(
-        action_dim=4, start_token=1000, vocab_size=1000, block_size=8, n_layer=6, n_head=6,
-        n_embd=384, attn_pdrop=0.1, embd_pdrop=0.1, beam_size=5, temperature=1.0, device="cpu",
-    )  # fmt: skip
-    task_emb = torch.nn.Embedding(45, 384)
-    obs_proj = torch.nn.Linear(39, 384)
+    vae, gpt, task_emb, obs_proj = authors_modules(args.authors_src)
     for m in (vae, gpt, task_emb, obs_proj):
         m.eval()
 

@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 import torch
 import torch.nn.functional as F
+from authors_modules import authors_modules
 from timing import timed
 
 
@@ -32,23 +32,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--batch", type=int, default=256)
     args = parser.parse_args()
-    sys.path.insert(0, args.authors_src)
-    from quest.algos.quest_modules.skill_gpt import SkillGPT
-    from quest.algos.quest_modules.skill_vae import SkillVAE
-
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    vae = SkillVAE(
-        action_dim=4, encoder_dim=256, decoder_dim=256, skill_block_size=32,
-        downsample_factor=4, attn_pdrop=0.1, use_causal_encoder=True, use_causal_decoder=True,
-        encoder_heads=4, encoder_layers=2, decoder_heads=4, decoder_layers=4, vq_type="fsq",
-        fsq_level=None, codebook_dim=512, codebook_size=1024,
-    )  # fmt: skip
-    gpt = SkillGPT(
-        action_dim=4, start_token=1000, vocab_size=1000, block_size=8, n_layer=6, n_head=6,
-        n_embd=384, attn_pdrop=0.1, embd_pdrop=0.1, beam_size=5, temperature=1.0, device="cpu",
-    )  # fmt: skip
-    task_emb, obs_proj = torch.nn.Embedding(45, 384), torch.nn.Linear(39, 384)
+    vae, gpt, task_emb, obs_proj = authors_modules(args.authors_src)
     b = args.batch
     actions = torch.rand(b, 32, 4) * 2 - 1
     task_id, state = torch.randint(0, 45, (b,)), torch.randn(b, 39)
