@@ -142,8 +142,12 @@ def test_the_wall_clock_table_sums_every_unit_once_all_seeds_are_done():
             "fewshot": {"seeds": {0: seed, 1: seed}},
             "fewshot_complete": True,
         },
-        "act": {"multitask": {"eval_s": 200.0}, "train_s": {"train": 1200.0},
-                "fewshot": {"seeds": {0: seed}}, "fewshot_complete": False},  # fmt: skip
+        "act": {
+            "multitask": {"eval_s": 200.0},
+            "train_s": {"train": 1200.0},
+            "fewshot": {"seeds": {0: seed}},
+            "fewshot_complete": False,
+        },
         "vqbet": {},  # not pretrained yet: no row
     }
     rows = [line for line in wall_clock_table(results) if line.startswith("| ")][1:]

@@ -777,7 +777,9 @@ def main(argv: list[str] | None = None) -> int:
                     policy_config=_policy_config(args.policy_config, name),
                 )
             args = _apply_protocol(args, "eval", EVAL_DEFAULTS)
-            summary = pipeline.compare(
+            from skillquest.experiments.compare import compare
+
+            summary = compare(
                 runs, args.run, _eval_config(args), args.resume, args.latency_repeats, args.log_to
             )
             say((Path(args.run) / "comparison.md").read_text())

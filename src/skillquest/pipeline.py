@@ -1,5 +1,5 @@
 """The recipes behind the CLI: train a policy (every training stage in order), fine-tune it
-few-shot, evaluate a run, compare policies (the demo is `experiments/demo.py`).
+few-shot, evaluate a run (multi-run recipes are in `experiments/`).
 
 A run folder:
 
@@ -8,8 +8,6 @@ A run folder:
     runs/<name>/policy/                  the trained policy (config.json + model.safetensors)
     runs/<name>/eval/<settings>/         eval_info.json, results.md (one per setting)
     runs/<name>/eval/latest.json         the folder of the newest evaluation
-
-A comparison (`compare`) holds one run folder per policy and comparison.{json,md}.
 """
 
 from __future__ import annotations
@@ -37,8 +35,6 @@ from skillquest.evaluate import (
     LiberoEnvs,
     MetaWorldEnvs,
     action_errors,
-    chunk_latency_ms,
-    comparison_table,
     rollout,
     write_report,
 )
@@ -363,12 +359,13 @@ def train(
 ) -> Policy:
     """Every training stage of the policy in order (QueST: tokenizer, then prior with the
     tokenizer frozen); saves runs/<name>/policy. `log_to`: tensorboard and/or wandb."""
-    return _train(run, Path(run_dir), resume, log_to)[0]
+    return train_with_data(run, Path(run_dir), resume, log_to)[0]
 
 
-def _train(
+def train_with_data(
     run: RunConfig, run_dir: Path, resume: bool, log_to: Sequence[str] = ()
 ) -> tuple[Policy, DemoDataset]:
+    """`train`, also giving back the dataset it trained on."""
     demos = read_demos(run)
     dim, shapes = demos.action_dim, demos.obs_shapes
     # An unknown policy or a bad field of its config is refused before anything is written.
@@ -594,57 +591,3 @@ def last_metrics(run_dir: Path, stage: str) -> dict:
     """The last logged row of a stage: its step and training time (resumes included)."""
     lines = (run_dir / stage / "metrics.jsonl").read_text().splitlines()
     return json.loads(lines[-1])
-
-
-def compare(
-    runs: dict[str, RunConfig],
-    out: str | Path,
-    config: EvalConfig,
-    resume: bool = False,
-    latency_repeats: int = 50,
-    log_to: Sequence[str] = (),
-) -> dict:
-    """Train every run (out/<name>), evaluate each on the same seeds and episodes, time
-    one chunk at batch 1 on this machine; writes out/comparison.json and .md."""
-    out = Path(out)
-    infos, results = {}, {}
-    for name, run in runs.items():
-        run_dir = out / name
-        policy, dataset = _train(run, run_dir, resume, log_to)
-        infos[name] = evaluate_run(run_dir, config, log_to=log_to)
-        one = dataset.batch(torch.tensor([0]))
-        last = {s: last_metrics(run_dir, s) for s in policy.training_stages}
-        results[name] = {
-            "policy": run.policy,
-            "preset": run.preset,
-            "params_m": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
-            "steps": {s: row["step"] for s, row in last.items()},
-            "train_s": {s: row["time_s"] for s, row in last.items()},
-            "chunk_latency_ms_b1": round(chunk_latency_ms(policy, one, latency_repeats), 2),
-            "chunk_length": policy.predict_action_chunk(one).shape[1],
-            "execution_horizon": policy.execution_horizon,
-            "mean_task_pc_success": infos[name]["overall"]["mean_task_pc_success"],
-            "per_task": {t["task"]: t["pc_success"] for t in infos[name]["per_task"]},
-        }
-    rows = {
-        "parameters (M)": {n: f"{r['params_m']:.2f}" for n, r in results.items()},
-        "gradient steps": {n: "+".join(map(str, r["steps"].values())) for n, r in results.items()},
-        "training time (s)": {n: f"{sum(r['train_s'].values()):.0f}" for n, r in results.items()},
-        "chunk latency, batch 1 (ms)": {
-            n: f"{r['chunk_latency_ms_b1']:.1f}" for n, r in results.items()
-        },
-        "actions executed / predicted": {
-            n: f"{r['execution_horizon']} / {r['chunk_length']}" for n, r in results.items()
-        },
-    }
-    summary = {
-        "eval": asdict(config),
-        "threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "runs": results,
-    }
-    if process_state().is_main_process:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "comparison.json", json.dumps(summary, indent=2) + "\n")
-        atomic_write_text(out / "comparison.md", comparison_table(infos, rows))
-    return summary
