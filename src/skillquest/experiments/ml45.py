@@ -261,12 +261,6 @@ class ML45:
         path = self._eval_info_path(run_dir, best)
         return read_json(path) if path is not None and path.exists() else None
 
-    def _checkpoints_eval_s(self, run_dir: Path) -> float:
-        path = self._eval_info_path(run_dir, True)
-        assert path is not None
-        infos = sorted((path.parent / "checkpoints").glob("*/eval_info.json"))
-        return round(sum(read_json(i)["overall"]["eval_s"] for i in infos), 1)
-
     def results(self) -> dict:
         """What has been measured so far, per policy (incomplete units are left out)."""
         out: dict[str, Any] = {}
@@ -280,14 +274,15 @@ class ML45:
                 seeds = {}
                 for seed in self.config.seeds:
                     run_dir = self.dir(policy, seed, variant)
-                    info = self._latest(run_dir, True)
-                    if info is not None:
+                    path = self._eval_info_path(run_dir, True)
+                    if path is not None and path.exists():
+                        info = read_json(path)
                         seeds[seed] = {
                             **_summary(info),
                             "best_checkpoint": info["best_checkpoint"],
                             "checkpoints": info["checkpoints"],
                             "train_s": _train_seconds(run_dir),
-                            "checkpoints_eval_s": self._checkpoints_eval_s(run_dir),
+                            "checkpoints_eval_s": _checkpoints_eval_s(path),
                         }
                 if seeds:
                     entry[f"fewshot{variant}"] = {"seeds": seeds, **_mean_se(seeds)}
@@ -331,6 +326,12 @@ def _mean_se(seeds: dict) -> dict:
 def _train_seconds(run_dir: Path) -> dict[str, float]:
     run = pipeline.load_run_config(run_dir)
     return {s: round(pipeline.last_metrics(run_dir, s)["time_s"], 1) for s in run.stages}
+
+
+def _checkpoints_eval_s(best_info: Path) -> float:
+    """Seconds of every checkpoint's evaluation beside a best-checkpoint eval_info.json."""
+    infos = (best_info.parent / "checkpoints").glob("*/eval_info.json")
+    return round(sum(read_json(i)["overall"]["eval_s"] for i in infos), 1)
 
 
 def _cell(value: float | None, se: float | None = None) -> str:
@@ -412,7 +413,7 @@ def wall_clock_table(results: dict) -> list[str]:
             continue
         stages = r["train_s"]
         seeds = r.get("fewshot", {}).get("seeds", {})
-        tune = [s["train_s"][next(iter(s["train_s"]))] for s in seeds.values()]
+        tune = [sum(s["train_s"].values()) for s in seeds.values()]
         evals = [s["checkpoints_eval_s"] for s in seeds.values()]
         pretrain = sum(stages.values())
         complete = r.get("fewshot_complete", False)
