@@ -5,7 +5,13 @@ import pytest
 import torch
 from conftest import write_synthetic_demos
 
-from skillquest.analysis.skills import analyze, codebook_usage, encode_windows, task_groups
+from skillquest.analysis.skills import (
+    analyze,
+    codebook_usage,
+    encode_windows,
+    rank_correlation,
+    task_groups,
+)
 from skillquest.data.dataset import DemoDataset
 from skillquest.pipeline import task_ids
 from skillquest.policies.quest import QuestPolicy, quest_config
@@ -65,6 +71,23 @@ def test_analyze_writes_figures_and_per_task_summaries(tmp_path):
     assert set(summary["reconstruction_l1"]["held-out"]) == {"sweep"}
     assert summary["windows"] == 60 and 0 < summary["codebook_used_fraction"] <= 1
     assert summary["tsne_groups"] == {"push": ["push-back", "push-wall"]}
+    assert "success %" not in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_success_per_task_is_set_beside_the_reconstruction(tmp_path):
+    policy, data = _policy_and_data(tmp_path, ("push-back", "push-wall"))
+    success = {"push-back": 40.0, "push-wall": 90.0, "reach": 10.0}
+    summary = analyze(policy, data, tmp_path / "out", max_windows=60, success=success)
+    text = (tmp_path / "out" / "summary.md").read_text()
+    assert "| training | push-back |" in text and "| 40 |" in text and "| 90 |" in text
+    assert summary["success_vs_reconstruction"] == {"tasks": 2, "spearman": None, "p": None}
+
+
+def test_rank_correlation_of_reconstruction_and_success():
+    l1 = {"a": 0.1, "b": 0.2, "c": 0.3, "d": 0.4}
+    worse_is_lower = rank_correlation(l1, {"a": 90.0, "b": 70.0, "c": 60.0, "d": 10.0, "e": 5.0})
+    assert worse_is_lower["tasks"] == 4 and worse_is_lower["spearman"] == -1.0
+    assert rank_correlation(l1, {"a": 1.0, "b": 2.0, "c": 3.0, "d": 4.0})["spearman"] == 1.0
 
 
 def test_analyzing_a_folder_that_is_no_run_is_a_clear_error(tmp_path):

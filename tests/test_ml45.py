@@ -156,3 +156,17 @@ def test_the_wall_clock_table_sums_every_unit_once_all_seeds_are_done():
         "| quest | 3000 (tokenizer 1000, prior 2000) | 300 | 100.0 | 600.0 | 4700 (1.31 h) |"
     )
     assert rows[1].endswith("| 100.0 | 600.0 | – |")  # one seed of three: no total yet
+
+
+def test_the_papers_tables_cover_the_split_and_average_to_its_figure():
+    from skillquest.envs.metaworld import ML45_TEST, task_set
+    from skillquest.experiments import paper_ml45
+
+    assert sorted(paper_ml45.MULTITASK) == sorted(task_set("ml45"))
+    assert sorted(paper_ml45.FEWSHOT) == sorted(ML45_TEST)
+    # Figure 3's bars as issue 13 quotes them; ResNet-T's 5-shot is only in the table.
+    assert paper_ml45.means() == {
+        "quest": (91.7, 71.9), "act": (91.7, 70.8), "diffusion": (90.0, 66.1),
+        "resnet_t": (88.2, 54.0), "vqbet": (86.1, 68.7), "prise": (None, 66.8),
+    }  # fmt: skip
+    assert paper_ml45.FEWSHOT["disassemble"]["quest"] == (76.4, 26.0)

@@ -564,6 +564,11 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument(
         "--max-windows", type=_positive_int, default=20_000, help="windows sampled per dataset"
     )
+    a.add_argument(
+        "--eval-info",
+        help="an eval_info.json whose success per task is set beside the reconstruction "
+        "(default: the run's evaluation, if it has exactly one)",
+    )
 
     pl = sub.add_parser("plot", help="training curves and success per task of runs, overlaid")
     pl.add_argument("--run", action="append", required=True, help="run folder (repeatable)")
@@ -758,7 +763,7 @@ def main(argv: list[str] | None = None) -> int:
 
             heldout = tuple(task_set(args.heldout_tasks)) if args.heldout_tasks else None
             out = args.out or Path(args.run) / "analysis"
-            analyze_run(args.run, out, args.heldout_data, heldout, args.max_windows)
+            analyze_run(args.run, out, args.heldout_data, heldout, args.max_windows, args.eval_info)
             say((Path(out) / "summary.md").read_text())
         elif args.command == "compare":
             names = args.policies.split(",")

@@ -5,7 +5,8 @@
 - codebook usage: how often each of the codes occurs over the dataset, the fraction used and
   the perplexity (exp of the entropy of the code frequencies: the number of equally used
   codes that would give the same spread);
-- reconstruction L1 per task, training tasks against held-out ones (padded steps excluded).
+- reconstruction L1 per task, training tasks against held-out ones (padded steps excluded),
+  and, given an evaluation of the run, its rank correlation with success per task.
 
 `analyze(run_dir, out_dir, ...)` writes skill_space.png, codebook_usage.png,
 reconstruction.png, summary.json and summary.md.
@@ -29,7 +30,7 @@ from skillquest.analysis.figures import pyplot
 from skillquest.data.dataset import DemoDataset
 from skillquest.policies import load_policy
 from skillquest.policies.base import eval_mode
-from skillquest.serialization import atomic_write_text
+from skillquest.serialization import atomic_write_text, read_json
 from skillquest.tokenizer import SkillTokenizer
 
 
@@ -139,9 +140,12 @@ def analyze(
     heldout: DemoDataset | None = None,
     max_windows: int = 20_000,
     seed: int = 0,
+    success: dict[str, float] | None = None,
 ) -> dict:
     """Skill space, codebook usage and per-task reconstruction of `policy`'s tokenizer on
-    `dataset` (and `heldout`); writes the figures and summaries into `out_dir`."""
+    `dataset` (and `heldout`); writes the figures and summaries into `out_dir`. `success`
+    (task -> %, from an evaluation) adds its Spearman correlation with the training tasks'
+    reconstruction L1."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tokenizer: SkillTokenizer = policy.tokenizer
@@ -194,9 +198,35 @@ def analyze(
             s: round(float(np.mean(list(t.values()))), 4) for s, t in per_task.items()
         },
     }
+    if success is not None:
+        summary["success"] = success
+        summary["success_vs_reconstruction"] = rank_correlation(per_task["training"], success)
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write_text(out / "summary.md", summary_markdown(summary))
     return summary
+
+
+def rank_correlation(l1: dict[str, float], success: dict[str, float]) -> dict:
+    """Spearman's rho (and its p-value) between reconstruction L1 and success over the
+    tasks in both: negative when the worse-reconstructed tasks are the less successful."""
+    from scipy.stats import spearmanr
+
+    tasks = sorted(set(l1) & set(success))
+    if len(tasks) < 3:
+        return {"tasks": len(tasks), "spearman": None, "p": None}
+    rho, p = spearmanr([l1[t] for t in tasks], [success[t] for t in tasks])
+    return {"tasks": len(tasks), "spearman": round(float(rho), 3), "p": float(f"{p:.2g}")}
+
+
+def _run_success(run_dir: Path, eval_info: str | Path | None) -> dict[str, float] | None:
+    """Success per task from `eval_info`, or from the run's evaluation if it has one only."""
+    if eval_info is None:
+        found = sorted((run_dir / "eval").glob("*/eval_info.json"))
+        if len(found) != 1:
+            return None
+        eval_info = found[0]
+    info = read_json(Path(eval_info))
+    return {t["task"]: t["pc_success"] for t in info["per_task"]}
 
 
 def analyze_run(
@@ -205,10 +235,12 @@ def analyze_run(
     heldout_data: str | Path | None = None,
     heldout_tasks: Sequence[str] | None = None,
     max_windows: int = 20_000,
+    eval_info: str | Path | None = None,
 ) -> dict:
     """`analyze` for a QueST run folder, on the run's own demonstrations; held-out demos
     (e.g. of ML45's five test tasks, or other demos of the same tasks) from
-    `heldout_data`. Default output: <run>/analysis."""
+    `heldout_data`; success per task from `eval_info` (default: the run's evaluation, if
+    it has exactly one). Default output: <run>/analysis."""
     run_dir = Path(run_dir)
     run = pipeline.load_run_config(run_dir)
     policy = load_policy(run_dir / "policy")
@@ -221,10 +253,14 @@ def analyze_run(
             raise ValueError("give the held-out tasks (--heldout-tasks) with --heldout-data")
         other = replace(run, data_dir=str(heldout_data), tasks=tuple(heldout_tasks))
         heldout = pipeline.load_dataset(other, policy, None)
-    return analyze(policy, dataset, out_dir or run_dir / "analysis", heldout, max_windows)
+    success = _run_success(run_dir, eval_info)
+    out = out_dir or run_dir / "analysis"
+    return analyze(policy, dataset, out, heldout, max_windows, success=success)
 
 
 def summary_markdown(summary: dict) -> str:
+    success = summary.get("success")  # task -> %, when the run's evaluation was given
+    extra = ("", "") if success is None else (" success % |", "---|")
     lines = [
         "# Skill tokenizer analysis",
         "",
@@ -235,10 +271,24 @@ def summary_markdown(summary: dict) -> str:
         "![codebook usage](codebook_usage.png)",
         "![reconstruction](reconstruction.png)",
         "",
-        "| demos | task | reconstruction L1 |",
-        "|---|---|---|",
+        "| demos | task | reconstruction L1 |" + extra[0],
+        "|---|---|---|" + extra[1],
     ]
+
+    def row(split: str, task: str, l1: str) -> str:
+        if success is None:
+            return f"| {split} | {task} | {l1} |"
+        rate = success.get(task) if split == "training" else None
+        return f"| {split} | {task} | {l1} | {'–' if rate is None else f'{rate:.0f}'} |"
+
     for split, tasks in summary["reconstruction_l1"].items():
-        lines += [f"| {split} | {task} | {l1:.4f} |" for task, l1 in tasks.items()]
-        lines.append(f"| {split} | **mean** | **{summary['mean_reconstruction_l1'][split]:.4f}** |")
+        lines += [row(split, task, f"{l1:.4f}") for task, l1 in tasks.items()]
+        lines.append(row(split, "**mean**", f"**{summary['mean_reconstruction_l1'][split]:.4f}**"))
+    if "success_vs_reconstruction" in summary:
+        c = summary["success_vs_reconstruction"]
+        lines += [
+            "",
+            f"Reconstruction L1 against success over {c['tasks']} training tasks: Spearman "
+            f"rho {c['spearman']} (p {c['p']}).",
+        ]
     return "\n".join(lines) + "\n"

@@ -34,22 +34,15 @@ from skillquest.analysis.figures import pyplot
 from skillquest.data.collect import CollectConfig, collect
 from skillquest.envs import metaworld as mw
 from skillquest.evaluate import EvalConfig
+from skillquest.experiments import paper_ml45
 from skillquest.pipeline import RunConfig
 from skillquest.policies import POLICIES
 from skillquest.protocols import Protocol, get_protocol
 from skillquest.serialization import atomic_write_text, read_json
 from skillquest.train import TrainConfig
 
-# As given in issue 13 for the paper's Figure 3 (multitask / 5-shot, %); the paper's source
-# in this repository has the figure without its image, so these are not read from it. The
-# QueST pair matches the one quoted by the authors' issue #27 ("91.7 reported", "71.9").
-PAPER_ML45 = {
-    "quest": (91.7, 71.9),
-    "act": (91.7, 70.8),
-    "diffusion": (90.0, 66.1),
-    "resnet_t": (88.2, None),
-    "vqbet": (86.1, 68.7),
-}
+# Policy -> (multitask %, 5-shot %): the means of the paper's appendix tables.
+PAPER_ML45 = paper_ml45.means()
 # The public reproduction of the authors' code (pairlab/QueST issue #27).
 AUTHORS_CODE_REPRODUCTION = {"quest": (84.3, 39.0)}
 # Share of the gradient steps per stage under the cpu budget.
@@ -298,6 +291,7 @@ class ML45:
             "protocol": self.protocol.name,
             "eval": asdict(self.eval),
             "paper": PAPER_ML45,
+            "paper_per_task": {"multitask": paper_ml45.MULTITASK, "fewshot": paper_ml45.FEWSHOT},
             "authors_code_reproduction": AUTHORS_CODE_REPRODUCTION,
             "results": results,
         }
@@ -379,22 +373,32 @@ def report_markdown(report: dict) -> str:
     lines += [
         "",
         f"The public reproduction of the authors' code (their issue #27): {repro[0]} % "
-        f"multitask, {repro[1]} % 5-shot. The paper's numbers are as given in issue 13.",
+        f"multitask, {repro[1]} % 5-shot. The paper's numbers are the means of its appendix "
+        "tables (per task below; images, MetaWorld v2, 5 seeds).",
         "",
         "![ML45](ml45.png)",
     ]
+    per_task = report["paper_per_task"]
     for policy, r in results.items():
         if "multitask" in r:
-            lines += ["", f"## {policy}", "", "| task | multitask % |", "|---|---|"]
-            lines += [f"| {t} | {v:.1f} |" for t, v in r["multitask"]["per_task"].items()]
+            lines += ["", f"## {policy}", "", "| task | multitask % | paper |", "|---|---|---|"]
+            for t, v in r["multitask"]["per_task"].items():
+                lines.append(
+                    f"| {t} | {v:.1f} | {_cell(per_task['multitask'].get(t, {}).get(policy))} |"
+                )
             lines.append(f"\nTraining time per stage (s): {r['train_s']}")
         if "fewshot" in r:
-            lines += ["", "| held-out task | 5-shot % per seed |", "|---|---|"]
+            lines += [
+                "",
+                "| held-out task | 5-shot % per seed | paper (mean ± s.e. over 5 seeds) |",
+                "|---|---|---|",
+            ]
             seeds = r["fewshot"]["seeds"]
             tasks = next(iter(seeds.values()))["per_task"]
             for task in tasks:
                 cells = ", ".join(f"{s['per_task'][task]:.0f}" for s in seeds.values())
-                lines.append(f"| {task} | {cells} |")
+                theirs = per_task["fewshot"].get(task, {}).get(policy, [None])
+                lines.append(f"| {task} | {cells} | {_cell(*theirs)} |")
     return "\n".join(lines) + "\n"
 
 
