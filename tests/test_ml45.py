@@ -170,3 +170,32 @@ def test_the_papers_tables_cover_the_split_and_average_to_its_figure():
         "resnet_t": (88.2, 54.0), "vqbet": (86.1, 68.7), "prise": (None, 66.8),
     }  # fmt: skip
     assert paper_ml45.FEWSHOT["disassemble"]["quest"] == (76.4, 26.0)
+
+
+def test_the_report_sets_our_figures_beside_the_papers_per_task_and_per_variant():
+    from dataclasses import asdict
+
+    from skillquest.experiments import paper_ml45
+    from skillquest.experiments.ml45 import PAPER_ML45, report_markdown
+
+    def seeds(value):
+        seed = {"mean": value, "per_task": {"box-close": value}, "train_s": {}}
+        return {0: {**seed, "checkpoints_eval_s": 1.0}}
+
+    quest = {
+        "multitask": {"mean": 80.0, "per_task": {"assembly": 32.0}, "eval_s": 1.0},
+        "train_s": {"tokenizer": 1.0, "prior": 1.0},
+        "fewshot": {"seeds": seeds(60.0), "mean": 60.0, "se": None},
+        "fewshot-frozen-decoder": {"seeds": seeds(55.0), "mean": 55.0, "se": None},
+    }
+    text = report_markdown({
+        "experiment": asdict(ML45Config(out="x")), "protocol": "metaworld-ml45-state",
+        "eval": {"episodes": 50, "seed": 1}, "paper": PAPER_ML45,
+        "paper_per_task": {"multitask": paper_ml45.MULTITASK, "fewshot": paper_ml45.FEWSHOT},
+        "authors_code_reproduction": {"quest": (84.3, 39.0)}, "results": {"quest": quest},
+    })  # fmt: skip
+    assert "| quest | 80.0 | 91.7 | 60.0 | 71.9 |" in text
+    assert "| assembly | 32.0 | 100.0 |" in text  # the paper's QueST on assembly
+    assert "| box-close | 60 | 84.0 ± 7.3 |" in text
+    assert "| the protocol's | 1 | 60.0 |" in text
+    assert "| finetune_decoder = False | 1 | 55.0 |" in text

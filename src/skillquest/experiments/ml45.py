@@ -365,9 +365,18 @@ def report_markdown(report: dict) -> str:
     quest = results.get("quest", {})
     ablations = [k for k in quest if k.startswith("fewshot-")]
     if ablations:
-        lines += ["", "QueST's few-shot variants:", "", "| variant | 5-shot % |", "|---|---|"]
+        lines += [
+            "",
+            "QueST's few-shot variants (the same pretrained QueST; the setting changed):",
+            "",
+            "| variant | seeds | 5-shot % |",
+            "|---|---|---|",
+        ]
         for key in ("fewshot", *ablations):
-            lines.append(f"| {key} | {_cell(quest[key]['mean'], quest[key]['se'])} |")
+            settings = FEWSHOT_VARIANTS[key.removeprefix("fewshot")]
+            label = ", ".join(f"{k} = {v}" for k, v in settings.items()) or "the protocol's"
+            r = quest[key]
+            lines.append(f"| {label} | {len(r['seeds'])} | {_cell(r['mean'], r['se'])} |")
     lines += ["", *wall_clock_table(results)]
     repro = report["authors_code_reproduction"]["quest"]
     lines += [
