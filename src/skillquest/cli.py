@@ -567,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument(
         "--eval-info",
         help="an eval_info.json whose success per task is set beside the reconstruction "
-        "(default: the run's evaluation, if it has exactly one)",
+        "(default: the run's newest evaluation)",
     )
 
     pl = sub.add_parser("plot", help="training curves and success per task of runs, overlaid")

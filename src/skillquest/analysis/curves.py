@@ -43,14 +43,18 @@ def read_metrics(run_dir: str | Path) -> dict[str, list[dict]]:
     return metrics
 
 
+def success_per_task(info: dict) -> dict[str, float]:
+    """Task -> success % of an eval_info."""
+    return {t["task"]: t["pc_success"] for t in info["per_task"]}
+
+
 def read_success(run_dir: str | Path) -> dict[str, float] | None:
     """Success per task of the run's newest evaluation (eval/latest.json), or None."""
     pointer = Path(run_dir) / "eval" / "latest.json"
     if not pointer.is_file():
         return None
     folder = pointer.parent / json.loads(pointer.read_text())["folder"]
-    info = json.loads((folder / "eval_info.json").read_text())
-    return {t["task"]: t["pc_success"] for t in info["per_task"]}
+    return success_per_task(json.loads((folder / "eval_info.json").read_text()))
 
 
 def labels(runs: Sequence[Path]) -> list[str]:

@@ -26,6 +26,7 @@ import torch
 from tqdm import tqdm
 
 from skillquest import pipeline
+from skillquest.analysis.curves import read_success, success_per_task
 from skillquest.analysis.figures import pyplot
 from skillquest.data.dataset import DemoDataset
 from skillquest.policies import load_policy
@@ -218,17 +219,6 @@ def rank_correlation(l1: dict[str, float], success: dict[str, float]) -> dict:
     return {"tasks": len(tasks), "spearman": round(float(rho), 3), "p": float(f"{p:.2g}")}
 
 
-def _run_success(run_dir: Path, eval_info: str | Path | None) -> dict[str, float] | None:
-    """Success per task from `eval_info`, or from the run's evaluation if it has one only."""
-    if eval_info is None:
-        found = sorted((run_dir / "eval").glob("*/eval_info.json"))
-        if len(found) != 1:
-            return None
-        eval_info = found[0]
-    info = read_json(Path(eval_info))
-    return {t["task"]: t["pc_success"] for t in info["per_task"]}
-
-
 def analyze_run(
     run_dir: str | Path,
     out_dir: str | Path | None = None,
@@ -239,8 +229,8 @@ def analyze_run(
 ) -> dict:
     """`analyze` for a QueST run folder, on the run's own demonstrations; held-out demos
     (e.g. of ML45's five test tasks, or other demos of the same tasks) from
-    `heldout_data`; success per task from `eval_info` (default: the run's evaluation, if
-    it has exactly one). Default output: <run>/analysis."""
+    `heldout_data`; success per task from `eval_info` (default: the run's newest
+    evaluation, if it has one). Default output: <run>/analysis."""
     run_dir = Path(run_dir)
     run = pipeline.load_run_config(run_dir)
     policy = load_policy(run_dir / "policy")
@@ -253,7 +243,7 @@ def analyze_run(
             raise ValueError("give the held-out tasks (--heldout-tasks) with --heldout-data")
         other = replace(run, data_dir=str(heldout_data), tasks=tuple(heldout_tasks))
         heldout = pipeline.load_dataset(other, policy, None)
-    success = _run_success(run_dir, eval_info)
+    success = success_per_task(read_json(eval_info)) if eval_info else read_success(run_dir)
     out = out_dir or run_dir / "analysis"
     return analyze(policy, dataset, out, heldout, max_windows, success=success)
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from skillquest.analysis.curves import success_per_task
 from skillquest.evaluate import EvalConfig, chunk_latency_ms, comparison_table
 from skillquest.pipeline import RunConfig, evaluate_run, last_metrics, train_with_data
 from skillquest.serialization import atomic_write_text
@@ -48,7 +49,7 @@ def compare(
             "chunk_length": policy.predict_action_chunk(one).shape[1],
             "execution_horizon": policy.execution_horizon,
             "mean_task_pc_success": infos[name]["overall"]["mean_task_pc_success"],
-            "per_task": {t["task"]: t["pc_success"] for t in infos[name]["per_task"]},
+            "per_task": success_per_task(infos[name]),
         }
     rows = {
         "parameters (M)": {n: f"{r['params_m']:.2f}" for n, r in results.items()},

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from skillquest import pipeline
+from skillquest.analysis.curves import success_per_task
 from skillquest.analysis.figures import pyplot
 from skillquest.data.collect import CollectConfig, collect
 from skillquest.envs import metaworld as mw
@@ -306,7 +307,7 @@ class ML45:
 def _summary(info: dict) -> dict:
     return {
         "mean": info["overall"]["mean_task_pc_success"],
-        "per_task": {t["task"]: t["pc_success"] for t in info["per_task"]},
+        "per_task": success_per_task(info),
         "eval_s": info["overall"].get("eval_s"),
     }
 
