@@ -16,10 +16,15 @@ def test_budgets_and_few_shot_variants_follow_the_protocols(tmp_path):
     stage = few.stages["finetune"]
     assert (few.num_demos, stage.num_checkpoints, stage.seed, stage.steps) == (5, 10, 2, 500)
     assert few.decoder_loss_weight == 0.0 and few.finetune_from == str(tmp_path / "quest/pretrain")
-    assert cpu.fewshot_run("quest", 0, "-frozen-decoder").finetune_decoder is False
-    assert cpu.fewshot_run("quest", 0, "-decoder-loss-10").decoder_loss_weight == 10.0
+    assert cpu.fewshot_run("quest", 0, "frozen-decoder").finetune_decoder is False
+    assert cpu.fewshot_run("quest", 0, "decoder-loss-10").decoder_loss_weight == 10.0
     assert cpu.fewshot_run("act", 0).decoder_loss_weight is None
-    assert cpu.variants("act") == ("",) and len(cpu.variants("quest")) == 3
+    assert cpu.variants("act") == ("default",) and len(cpu.variants("quest")) == 3
+    assert cpu.dir("quest", 1, "decoder-loss-10").name == "fewshot-decoder-loss-10-seed1"
+    assert cpu.dir("quest", 1).name == "fewshot-seed1"
+    # One variant on its own: the other policies still run their default fine-tuning.
+    only = ML45(ML45Config(out=str(tmp_path), variants=("decoder-loss-10",)))
+    assert only.variants("quest") == ("decoder-loss-10",) and only.variants("act") == ("default",)
     paper = ML45(ML45Config(out=str(tmp_path), budget="paper", preset="paper"))
     stages = paper.pretrain_run("quest").stages
     assert (stages["tokenizer"].epochs, stages["tokenizer"].batch_size) == (200, 256)
@@ -34,13 +39,15 @@ def test_bad_experiment_settings_are_refused(tmp_path):
         ML45Config(protocol="libero-90")
     with pytest.raises(ValueError, match="budget must be"):
         ML45Config(budget="gpu")
+    with pytest.raises(ValueError, match="few-shot variants \\['decoder-loss-5'\\]"):
+        ML45Config(variants=("default", "decoder-loss-5"))
 
 
 def test_the_experiment_runs_end_to_end_and_a_rerun_skips_every_unit(tmp_path, capsys):
     config = ML45Config(
         out=str(tmp_path / "out"), data_dir=str(tmp_path / "data"), policies=("quest",),
         tasks="reach", heldout_tasks="drawer-close", demos=5, pretrain_steps=6,
-        finetune_steps=3, seeds=(0, 1), ablations=False, episodes=1, max_steps=10,
+        finetune_steps=3, seeds=(0, 1), variants=("default",), episodes=1, max_steps=10,
     )  # fmt: skip
     report = ML45(config).run()
     quest = report["results"]["quest"]
@@ -68,7 +75,7 @@ def _tiny(tmp_path, **fields) -> ML45Config:
     settings = dict(
         out=str(tmp_path / "out"), data_dir=str(tmp_path / "data"), policies=("quest",),
         tasks="reach", heldout_tasks="drawer-close", demos=5, pretrain_steps=6,
-        finetune_steps=3, seeds=(0,), ablations=False, episodes=1, max_steps=10,
+        finetune_steps=3, seeds=(0,), variants=("default",), episodes=1, max_steps=10,
     )  # fmt: skip
     return ML45Config(**{**settings, **fields})
 
@@ -110,7 +117,7 @@ def test_a_unit_killed_mid_way_resumes(tmp_path):
         sys.executable, "-m", "skillquest.cli", "reproduce", "ml45", "--policies", "quest",
         "--out", str(tmp_path / "out"), "--data", str(tmp_path / "data"), "--tasks", "reach",
         "--heldout-tasks", "drawer-close", "--demos", "5", "--pretrain-steps", "100",
-        "--finetune-steps", "3", "--seeds", "0", "--no-ablations", "--episodes", "1",
+        "--finetune-steps", "3", "--seeds", "0", "--variants", "default", "--episodes", "1",
         "--max-steps", "10",
     ]  # fmt: skip
     process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

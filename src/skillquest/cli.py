@@ -607,10 +607,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--finetune-steps", type=_positive_int, default=1_000)
     r.add_argument("--seeds", default="0,1,2", help="few-shot fine-tuning seeds")
     r.add_argument(
-        "--no-ablations",
-        dest="ablations",
-        action="store_false",
-        help="skip QueST's few-shot variants (frozen decoder, decoder-loss weight 10)",
+        "--variants",
+        help="QueST's few-shot variants to run, of default,frozen-decoder,decoder-loss-10 "
+        "(default: all three; the other policies run only the default)",
     )
     r.add_argument("--episodes", type=_positive_int, help="per task (default: the protocol's)")
     r.add_argument("--eval-seed", type=int, default=1)
@@ -734,7 +733,7 @@ def main(argv: list[str] | None = None) -> int:
                     pretrain_steps=args.pretrain_steps,
                     finetune_steps=args.finetune_steps,
                     seeds=tuple(int(s) for s in args.seeds.split(",")),
-                    ablations=args.ablations,
+                    **({"variants": tuple(args.variants.split(","))} if args.variants else {}),
                     episodes=args.episodes,
                     eval_seed=args.eval_seed,
                     max_steps=args.max_steps,

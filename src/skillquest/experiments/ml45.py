@@ -49,10 +49,10 @@ AUTHORS_CODE_REPRODUCTION = {"quest": (84.3, 39.0)}
 # Share of the gradient steps per stage under the cpu budget.
 STAGE_SHARES = {"quest": {"tokenizer": 0.3, "prior": 0.7}, "vqbet": {"vq": 0.3, "gpt": 0.7}}
 CPU_RECIPE = {"lr": 1e-3, "warmup_steps": 100, "grad_clip": 1.0, "batch_size": 128}
-FEWSHOT_VARIANTS = {  # QueST's few-shot ablations: folder suffix -> RunConfig fields
-    "": {},
-    "-frozen-decoder": {"finetune_decoder": False},
-    "-decoder-loss-10": {"decoder_loss_weight": 10.0},
+FEWSHOT_VARIANTS = {  # QueST's few-shot ablations: name -> RunConfig fields
+    "default": {},
+    "frozen-decoder": {"finetune_decoder": False},
+    "decoder-loss-10": {"decoder_loss_weight": 10.0},
 }
 
 
@@ -67,7 +67,8 @@ class ML45Config:
     pretrain_steps: int = 10_000  # cpu budget: gradient steps per policy
     finetune_steps: int = 1_000  # cpu budget: per few-shot run
     seeds: tuple[int, ...] = (0, 1, 2)  # few-shot fine-tuning seeds
-    ablations: bool = True  # QueST without decoder fine-tuning, decoder-loss weight 10
+    # QueST's few-shot variants to run (FEWSHOT_VARIANTS); the other policies run "default".
+    variants: tuple[str, ...] = tuple(FEWSHOT_VARIANTS)
     episodes: int | None = None  # default: the protocol's (50)
     eval_seed: int = 1
     max_steps: int | None = None  # per episode; default MetaWorld's 500
@@ -82,6 +83,10 @@ class ML45Config:
     def __post_init__(self) -> None:
         self.policies = tuple(self.policies)
         self.seeds = tuple(self.seeds)
+        self.variants = tuple(self.variants)
+        bad = sorted(set(self.variants) - set(FEWSHOT_VARIANTS))
+        if bad or not self.variants:
+            raise ValueError(f"few-shot variants {bad}: choose from {list(FEWSHOT_VARIANTS)}")
         unknown = sorted(set(self.policies) - set(POLICIES))
         if unknown:
             raise ValueError(f"unknown policies {unknown}; choose from {sorted(POLICIES)}")
@@ -168,7 +173,7 @@ class ML45:
             protocol=self.protocol.name,
         )
 
-    def fewshot_run(self, policy: str, seed: int, variant: str = "") -> RunConfig:
+    def fewshot_run(self, policy: str, seed: int, variant: str = "default") -> RunConfig:
         stage, plan = next(iter(self.fewshot.stages(policy).items()))
         run = RunConfig(
             data_dir=self.data_dir,
@@ -183,12 +188,13 @@ class ML45:
         )
         return replace(run, **FEWSHOT_VARIANTS[variant])
 
-    def dir(self, policy: str, seed: int | None = None, variant: str = "") -> Path:
-        name = "pretrain" if seed is None else f"fewshot{variant}-seed{seed}"
-        return self.out / policy / name
+    def dir(self, policy: str, seed: int | None = None, variant: str = "default") -> Path:
+        if seed is None:
+            return self.out / policy / "pretrain"
+        return self.out / policy / f"fewshot{_suffix(variant)}-seed{seed}"
 
     def variants(self, policy: str) -> tuple[str, ...]:
-        return tuple(FEWSHOT_VARIANTS) if policy == "quest" and self.config.ablations else ("",)
+        return self.config.variants if policy == "quest" else ("default",)
 
     # ---- units --------------------------------------------------------------------------
     def collect(self) -> None:
@@ -234,7 +240,7 @@ class ML45:
             for seed in self.config.seeds:
                 run_dir = self.dir(policy, seed, variant)
                 run = self.fewshot_run(policy, seed, variant)
-                name = f"{policy} 5-shot{variant} seed {seed}"
+                name = f"{policy} 5-shot{_suffix(variant)} seed {seed}"
                 _unit(f"{name} fine-tuning", lambda d=run_dir: self._trained(d),
                       lambda r=run, d=run_dir: pipeline.finetune(r, d, resume=True))  # fmt: skip
                 _unit(f"{name} checkpoints", lambda d=run_dir: self._eval_done(d, True),
@@ -279,8 +285,8 @@ class ML45:
                             "checkpoints_eval_s": _checkpoints_eval_s(path),
                         }
                 if seeds:
-                    entry[f"fewshot{variant}"] = {"seeds": seeds, **_mean_se(seeds)}
-                    if not variant:
+                    entry[f"fewshot{_suffix(variant)}"] = {"seeds": seeds, **_mean_se(seeds)}
+                    if variant == "default":
                         entry["fewshot_complete"] = len(seeds) == len(self.config.seeds)
             out[policy] = entry
         return out
@@ -302,6 +308,11 @@ class ML45:
             figure(results, self.out / "ml45.png")
         _log(f"report: {self.out / 'report.md'}")
         return report
+
+
+def _suffix(variant: str) -> str:
+    """Folder and report-key suffix of a few-shot variant ("" for the default)."""
+    return "" if variant == "default" else f"-{variant}"
 
 
 def _summary(info: dict) -> dict:
@@ -364,8 +375,8 @@ def report_markdown(report: dict) -> str:
             f"{_cell(few.get('mean'), few.get('se'))} | {_cell(p_few)} |"
         )
     quest = results.get("quest", {})
-    ablations = [k for k in quest if k.startswith("fewshot-")]
-    if ablations:
+    variants = {f"fewshot{_suffix(v)}": v for v in FEWSHOT_VARIANTS}  # report key -> variant
+    if any(k in quest for k in variants if k != "fewshot"):
         lines += [
             "",
             "QueST's few-shot variants (the same pretrained QueST; the setting changed):",
@@ -373,8 +384,8 @@ def report_markdown(report: dict) -> str:
             "| variant | seeds | 5-shot % |",
             "|---|---|---|",
         ]
-        for key in ("fewshot", *ablations):
-            settings = FEWSHOT_VARIANTS[key.removeprefix("fewshot")]
+        for key in [k for k in variants if k in quest]:
+            settings = FEWSHOT_VARIANTS[variants[key]]
             label = ", ".join(f"{k} = {v}" for k, v in settings.items()) or "the protocol's"
             r = quest[key]
             lines.append(f"| {label} | {len(r['seeds'])} | {_cell(r['mean'], r['se'])} |")
