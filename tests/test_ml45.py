@@ -39,6 +39,8 @@ def test_bad_experiment_settings_are_refused(tmp_path):
         ML45Config(protocol="libero-90")
     with pytest.raises(ValueError, match="budget must be"):
         ML45Config(budget="gpu")
+    with pytest.raises(ValueError, match="no report to include"):
+        ML45Config(include=(str(tmp_path / "report.json"),))
     with pytest.raises(ValueError, match="few-shot variants \\['decoder-loss-5'\\]"):
         ML45Config(variants=("default", "decoder-loss-5"))
 
@@ -147,22 +149,20 @@ def test_the_wall_clock_table_sums_every_unit_once_all_seeds_are_done():
             "multitask": {"eval_s": 300.0},
             "train_s": {"tokenizer": 1000.0, "prior": 2000.0},
             "fewshot": {"seeds": {0: seed, 1: seed}},
-            "fewshot_complete": True,
         },
         "act": {
             "multitask": {"eval_s": 200.0},
             "train_s": {"train": 1200.0},
             "fewshot": {"seeds": {0: seed}},
-            "fewshot_complete": False,
         },
         "vqbet": {},  # not pretrained yet: no row
     }
-    rows = [line for line in wall_clock_table(results) if line.startswith("| ")][1:]
+    rows = [line for line in wall_clock_table(results, 2) if line.startswith("| ")][1:]
     assert len(rows) == 2
     assert rows[0] == (
         "| quest | 3000 (tokenizer 1000, prior 2000) | 300 | 100.0 | 600.0 | 4700 (1.31 h) |"
     )
-    assert rows[1].endswith("| 100.0 | 600.0 | – |")  # one seed of three: no total yet
+    assert rows[1].endswith("| 100.0 | 600.0 | – |")  # one seed of two: no total yet
 
 
 def test_the_papers_tables_cover_the_split_and_average_to_its_figure():
@@ -206,3 +206,30 @@ def test_the_report_sets_our_figures_beside_the_papers_per_task_and_per_variant(
     assert "| box-close | 60 | 84.0 ± 7.3 |" in text
     assert "| the protocol's | 1 | 60.0 |" in text
     assert "| finetune_decoder = False | 1 | 55.0 |" in text
+
+
+def test_an_earlier_reports_units_fill_what_the_run_folder_lacks(tmp_path):
+    def unit(mean):
+        return {"mean": mean, "per_task": {}, "train_s": {}, "checkpoints_eval_s": 1.0}
+
+    earlier = {
+        "diffusion": {
+            "multitask": {"mean": 80.0, "per_task": {}, "eval_s": 1.0},
+            "train_s": {"train": 2.0},
+            "fewshot": {"seeds": {"0": unit(64.0), "1": unit(62.0), "2": unit(10.0)}},
+        },
+        "act": {"fewshot": {"seeds": {"5": unit(70.0)}}},  # a seed this experiment lacks
+    }
+    path = tmp_path / "earlier.json"
+    path.write_text(json.dumps({"results": earlier}))
+    experiment = ML45(ML45Config(out=str(tmp_path), policies=("act", "diffusion"),
+                                 include=(str(path),)))  # fmt: skip
+    here = {"act": {}, "diffusion": {"fewshot": {"seeds": {2: unit(66.0)}}}}
+    merged, taken = experiment.included_results(here)
+    diffusion = merged["diffusion"]
+    assert [s["mean"] for s in diffusion["fewshot"]["seeds"].values()] == [64.0, 62.0, 66.0]
+    assert (diffusion["fewshot"]["mean"], diffusion["fewshot"]["se"]) == (64.0, 1.15)
+    assert diffusion["multitask"]["mean"] == 80.0 and diffusion["train_s"] == {"train": 2.0}
+    assert merged["act"] == {}
+    assert taken == [f"diffusion: multitask; 5-shot seeds 0, 1 ({path})"]
+    assert here["diffusion"]["fewshot"]["seeds"].keys() == {2}  # the run folder's left as it was

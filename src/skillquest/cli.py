@@ -619,6 +619,14 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--heldout-tasks", help="other held-out tasks than ML45's five")
     r.add_argument("--demos", type=_positive_int, help="collected per task (default 100)")
     r.add_argument("--report-only", action="store_true", help="write the report of what exists")
+    r.add_argument(
+        "--include",
+        action="append",
+        default=[],
+        metavar="REPORT_JSON",
+        help="an earlier report.json whose units this run folder lacks (e.g. measured on "
+        "another machine); repeatable; the run folder's own units win",
+    )
 
     args = parser.parse_args(argv)
     if args.command == "protocols":
@@ -741,6 +749,7 @@ def main(argv: list[str] | None = None) -> int:
                     tasks=args.tasks,
                     heldout_tasks=args.heldout_tasks,
                     demos=args.demos,
+                    include=tuple(args.include),
                 )
             )
             experiment.report() if args.report_only else experiment.run()

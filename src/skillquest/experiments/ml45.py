@@ -78,12 +78,19 @@ class ML45Config:
     demos: int | None = None  # collected per task; default the protocol's (100)
     env_workers: int = EvalConfig.env_workers
     collect_workers: int = 2
+    # Earlier report.json files whose units this run folder lacks (a unit measured in the
+    # run folder wins): results kept when their run folders are gone or on another machine.
+    include: tuple[str, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)  # recorded with the report
 
     def __post_init__(self) -> None:
         self.policies = tuple(self.policies)
         self.seeds = tuple(self.seeds)
         self.variants = tuple(self.variants)
+        self.include = tuple(self.include)
+        missing = [p for p in self.include if not Path(p).is_file()]
+        if missing:
+            raise ValueError(f"no report to include at {missing}")
         bad = sorted(set(self.variants) - set(FEWSHOT_VARIANTS))
         if bad or not self.variants:
             raise ValueError(f"few-shot variants {bad}: choose from {list(FEWSHOT_VARIANTS)}")
@@ -286,13 +293,38 @@ class ML45:
                         }
                 if seeds:
                     entry[f"fewshot{_suffix(variant)}"] = {"seeds": seeds, **_mean_se(seeds)}
-                    if variant == "default":
-                        entry["fewshot_complete"] = len(seeds) == len(self.config.seeds)
             out[policy] = entry
         return out
 
+    def included_results(self, results: dict) -> tuple[dict, list[str]]:
+        """`results` with the units of the included reports that it lacks, and what came in."""
+        merged = {policy: dict(entry) for policy, entry in results.items()}
+        taken: list[str] = []
+        for path in self.config.include:
+            earlier = read_json(Path(path))["results"]
+            for policy, entry in merged.items():
+                old, units = earlier.get(policy, {}), []
+                if "multitask" not in entry and "multitask" in old:
+                    entry["multitask"], entry["train_s"] = old["multitask"], old["train_s"]
+                    units.append("multitask")
+                for variant in self.variants(policy):
+                    key = f"fewshot{_suffix(variant)}"
+                    seeds = entry.get(key, {}).get("seeds", {})
+                    extra = {
+                        int(seed): unit
+                        for seed, unit in old.get(key, {}).get("seeds", {}).items()
+                        if int(seed) in self.config.seeds and int(seed) not in seeds
+                    }
+                    if extra:
+                        seeds = dict(sorted({**seeds, **extra}.items()))
+                        entry[key] = {"seeds": seeds, **_mean_se(seeds)}
+                        units.append(f"5-shot{_suffix(variant)} seeds {', '.join(map(str, extra))}")
+                if units:
+                    taken.append(f"{policy}: {'; '.join(units)} ({path})")
+        return merged, taken
+
     def report(self) -> dict:
-        results = self.results()
+        results, included = self.included_results(self.results())
         report = {
             "experiment": asdict(self.config),
             "protocol": self.protocol.name,
@@ -301,6 +333,7 @@ class ML45:
             "paper_per_task": {"multitask": paper_ml45.MULTITASK, "fewshot": paper_ml45.FEWSHOT},
             "authors_code_reproduction": AUTHORS_CODE_REPRODUCTION,
             "results": results,
+            "included": included,
         }
         atomic_write_text(self.out / "report.json", json.dumps(report, indent=2) + "\n")
         atomic_write_text(self.out / "report.md", report_markdown(report))
@@ -389,7 +422,10 @@ def report_markdown(report: dict) -> str:
             label = ", ".join(f"{k} = {v}" for k, v in settings.items()) or "the protocol's"
             r = quest[key]
             lines.append(f"| {label} | {len(r['seeds'])} | {_cell(r['mean'], r['se'])} |")
-    lines += ["", *wall_clock_table(results)]
+    lines += ["", *wall_clock_table(results, len(e["seeds"]))]
+    if report.get("included"):
+        lines += ["", "Units taken from earlier reports (their run folders are not in this one):"]
+        lines += [f"- {unit}" for unit in report["included"]]
     repro = report["authors_code_reproduction"]["quest"]
     lines += [
         "",
@@ -423,8 +459,8 @@ def report_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def wall_clock_table(results: dict) -> list[str]:
-    """Seconds per unit of each policy's pipeline; the total once every unit is done."""
+def wall_clock_table(results: dict, num_seeds: int) -> list[str]:
+    """Seconds per unit of each policy's pipeline; the total once all `num_seeds` are done."""
     lines = [
         "Wall clock per unit (s; 5-shot: mean over the seeds done; total: pretraining, "
         "multitask evaluation and every seed's fine-tuning and checkpoint evaluations):",
@@ -441,7 +477,7 @@ def wall_clock_table(results: dict) -> list[str]:
         tune = [sum(s["train_s"].values()) for s in seeds.values()]
         evals = [s["checkpoints_eval_s"] for s in seeds.values()]
         pretrain = sum(stages.values())
-        complete = r.get("fewshot_complete", False)
+        complete = len(seeds) == num_seeds
         total = pretrain + r["multitask"]["eval_s"] + sum(tune) + sum(evals)
         lines.append(
             f"| {policy} | {pretrain:.0f} ({', '.join(f'{k} {v:.0f}' for k, v in stages.items())})"
