@@ -292,7 +292,7 @@ class ML45:
                             "checkpoints_eval_s": _checkpoints_eval_s(path),
                         }
                 if seeds:
-                    entry[f"fewshot{_suffix(variant)}"] = {"seeds": seeds, **_mean_se(seeds)}
+                    entry[_report_key(variant)] = {"seeds": seeds, **_mean_se(seeds)}
             out[policy] = entry
         return out
 
@@ -308,7 +308,7 @@ class ML45:
                     entry["multitask"], entry["train_s"] = old["multitask"], old["train_s"]
                     units.append("multitask")
                 for variant in self.variants(policy):
-                    key = f"fewshot{_suffix(variant)}"
+                    key = _report_key(variant)
                     seeds = entry.get(key, {}).get("seeds", {})
                     extra = {
                         int(seed): unit
@@ -346,6 +346,11 @@ class ML45:
 def _suffix(variant: str) -> str:
     """Folder and report-key suffix of a few-shot variant ("" for the default)."""
     return "" if variant == "default" else f"-{variant}"
+
+
+def _report_key(variant: str) -> str:
+    """Where a few-shot variant's seeds sit in a policy's results ("fewshot" for the default)."""
+    return f"fewshot{_suffix(variant)}"
 
 
 def _summary(info: dict) -> dict:
@@ -408,7 +413,7 @@ def report_markdown(report: dict) -> str:
             f"{_cell(few.get('mean'), few.get('se'))} | {_cell(p_few)} |"
         )
     quest = results.get("quest", {})
-    variants = {f"fewshot{_suffix(v)}": v for v in FEWSHOT_VARIANTS}  # report key -> variant
+    variants = {_report_key(v): v for v in FEWSHOT_VARIANTS}
     if any(k in quest for k in variants if k != "fewshot"):
         lines += [
             "",
